@@ -1,0 +1,121 @@
+"""Env-steps/s of ``make_env("gate")`` beside raw ``mujoco.batch.Batch`` on the same model.
+
+Both loops step the very same compiled model (``env.mj_model``) with the same
+``frame_skip``, number of simulations and threads, with random actions; the
+env loop also runs TorchRL's plumbing, the paper's four terms and the episode
+metrics, and resets finished envs (``step_and_maybe_reset``). Rounds of the two
+loops are interleaved and the medians compared, so that the ratio holds on a
+shared, noisy machine. Each size runs in its own process, so the peak memory
+(max RSS) printed for it is that size's own.
+
+Usage::
+
+    python benchmarks/env_throughput.py                 # 1, 30, 300, 3000 envs
+    python benchmarks/env_throughput.py --sizes 300 --rounds 10 --threads 2
+
+VMAS ``joint_passage`` reference (measured on this project's 2-core machine
+with 2 threads): about 2.5k env-steps/s at 300 envs and 7.0k at 3000.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+VMAS_REFERENCE = {300: 2500.0, 3000: 7000.0}
+
+
+def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str) -> dict:
+    import numpy as np
+    import torch
+
+    from torchrl_collab.envs import make_env
+
+    torch.set_num_threads(1)
+    env = make_env(scene, num_envs=num_envs, seed=0, num_threads=threads)
+    base = env.base_env
+    import mujoco.batch
+
+    raw = mujoco.batch.Batch(base.mj_model, num_envs, nthread=threads)
+    ctrl = raw.bind("ctrl")
+    rng = np.random.default_rng(0)
+    low, high = -base.team.robot.command_bounds, base.team.robot.command_bounds
+    low, high = np.tile(low, base.n_agents), np.tile(high, base.n_agents)
+    td = env.reset()
+    spec = env.full_action_spec["agents", "action"]
+
+    def raw_round() -> float:
+        start = time.perf_counter()
+        for _ in range(steps):
+            ctrl[:] = rng.uniform(low, high, size=ctrl.shape)
+            raw.step(nstep=base.frame_skip)
+        return steps * num_envs / (time.perf_counter() - start)
+
+    def env_round() -> float:
+        nonlocal td
+        start = time.perf_counter()
+        for _ in range(steps):
+            td.set(("agents", "action"), spec.rand())
+            _, td = env.step_and_maybe_reset(td)
+        return steps * num_envs / (time.perf_counter() - start)
+
+    raw_round(), env_round()  # warm up
+    raw_rates, env_rates = [], []
+    for _ in range(rounds):
+        raw_rates.append(raw_round())
+        env_rates.append(env_round())
+    raw_rate, env_rate = statistics.median(raw_rates), statistics.median(env_rates)
+    return {
+        "num_envs": num_envs, "threads": threads, "frame_skip": base.frame_skip,
+        "raw_steps_per_s": raw_rate, "env_steps_per_s": env_rate, "ratio": env_rate / raw_rate,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 30, 300, 3000])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--steps", type=int, default=None,
+                        help="steps per round (default: about 60k env-steps per round)")
+    parser.add_argument("--scene", default="gate")
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+
+    if args.single:  # child process: one size, result as JSON on stdout
+        steps = args.steps or max(20, min(400, 60_000 // args.sizes[0]))
+        print(json.dumps(measure(args.sizes[0], args.threads, args.rounds, steps, args.scene)))
+        return
+
+    results = []
+    for size in args.sizes:
+        cmd = [sys.executable, __file__, "--single", "--sizes", str(size), "--threads",
+               str(args.threads), "--rounds", str(args.rounds), "--scene", args.scene]
+        if args.steps:
+            cmd += ["--steps", str(args.steps)]
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        results.append(json.loads(out.strip().splitlines()[-1]))
+
+    print(f"scene={args.scene} threads={args.threads} frame_skip={results[0]['frame_skip']} "
+          f"rounds={args.rounds} (medians)")
+    print(f"{'envs':>6} {'raw MuJoCo/s':>13} {'make_env/s':>11} {'ratio':>6} "
+          f"{'x VMAS':>7} {'peak RSS MiB':>13}")
+    for r in results:
+        vmas = VMAS_REFERENCE.get(r["num_envs"])
+        vs = f"{r['env_steps_per_s'] / vmas:6.1f}x" if vmas else "      -"
+        print(f"{r['num_envs']:>6} {r['raw_steps_per_s']:>13.0f} {r['env_steps_per_s']:>11.0f} "
+              f"{r['ratio']:>6.2f} {vs:>7} {r['peak_rss_mib']:>13.0f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,414 @@
+"""The paper's reward and cost terms, a cost penalty and episode metrics, as TorchRL transforms.
+
+Each term is a :class:`~torchrl.envs.transforms.Transform` that reads a few
+documented keys, so it works on any env that provides them (not only
+:class:`~torchrl_collab.envs.TransportEnv`). A term writes its value, shape
+``[*B, 1]``, under its own key (``("reward_terms", name)`` or
+``("cost_terms", name)``, for logging) and adds it to the team signal
+broadcast to every agent: ``("agents", "reward")`` or ``("agents", "cost")``,
+shape ``[*B, n_agents, 1]``. Terms are additive, so their order does not matter;
+:class:`CostPenalty` must come after the cost terms and :class:`EpisodeMetrics`
+last.
+
+Quantities at time ``t`` are read from the step's input tensordict, those at
+``t + 1`` from its ``"next"`` tensordict, so a term such as ``r_f`` needs no
+"previous position" entry.
+
+Paper (Lei et al., "Dual-Quadruped Collaborative Transportation in Narrow
+Environments via Safe Reinforcement Learning"), Section II-B, with
+``I(.)`` the indicator:
+
+- :class:`MoveForwardReward`: ``r_f = w_f I(|p_t - p_d| < |p_{t-1} - p_d|)``
+- :class:`DestinationReward`: ``r_d = w_d I(|p_t - p_d| < b)``
+- :class:`OpposingCommandCost`: ``c_m = w_m I(a_l^a a_l^b < 0)``
+- :class:`CollisionCost`: ``c_c = w_c sum_i I(o_i > 0)``
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+TEAM_REWARD_KEY = ("agents", "reward")
+TEAM_COST_KEY = ("agents", "cost")
+
+
+def _check_weight(owner: str, name: str, value: float) -> float:
+    value = float(value)
+    if not value >= 0 or value == float("inf"):
+        raise ValueError(f"{owner}: {name} must be a finite number >= 0, got {value}")
+    return value
+
+
+def _batch_shape(next_tensordict: TensorDictBase, team_key: NestedKey) -> torch.Size:
+    # the team signal is [*B, n_agents, 1]
+    return next_tensordict.get(team_key).shape[:-2]
+
+
+def _set_spec(spec: Composite, key: NestedKey, leaf) -> None:
+    """Set ``spec[key] = leaf``, creating nested composites with the parent's shape."""
+    key = (key,) if isinstance(key, str) else tuple(key)
+    node = spec
+    for part in key[:-1]:
+        if part not in node.keys():
+            node[part] = Composite(shape=spec.shape, device=spec.device)
+        node = node[part]
+    node[key[-1]] = leaf
+
+
+class _TeamTerm(Transform):
+    """One term of the team reward or cost: written under ``term_key`` and added to ``team_key``."""
+
+    team_key: NestedKey
+
+    def __init__(self, *, in_keys: Sequence[NestedKey], term_key: NestedKey,
+                 team_key: NestedKey):
+        super().__init__(in_keys=list(in_keys), out_keys=[term_key])
+        self.term_key = term_key
+        self.team_key = team_key
+
+    def term(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
+        """The term's value, ``[*B, 1]``, for the step ``tensordict -> next_tensordict``."""
+        raise NotImplementedError
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
+        value = self.term(tensordict, next_tensordict)
+        next_tensordict.set(self.term_key, value)
+        team = next_tensordict.get(self.team_key)
+        # [*B, 1] -> [*B, 1, 1]: the same team value for every agent
+        next_tensordict.set(self.team_key, team + value.unsqueeze(-2).to(team.dtype))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+        shape = tensordict_reset.get(TEAM_COST_KEY).shape[:-2]
+        tensordict_reset.set(self.term_key, torch.zeros(*shape, 1, device=tensordict_reset.device))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        _set_spec(observation_spec, self.term_key,
+                  Unbounded((*observation_spec.shape, 1), device=observation_spec.device))
+        return observation_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError(
+            f"{type(self).__name__} needs a step (t -> t+1): use it inside a TransformedEnv.")
+
+
+class MoveForwardReward(_TeamTerm):
+    """``r_f = weight * I(|p_{t+1} - p_d| < |p_t - p_d|)``: the payload got closer.
+
+    Keyword Args:
+        weight: ``w_f`` (1 in the paper).
+        position_key: the payload centre, ``[*B, 2]``.
+        destination_key: the destination, ``[*B, 2]``.
+        term_key: where the term is written.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_collab.envs import TransportEnv
+        >>> from torchrl_collab.envs.transforms import MoveForwardReward
+        >>> env = TransformedEnv(TransportEnv(num_envs=2, seed=0), MoveForwardReward())
+        >>> td = env.rollout(2)
+        >>> td["next", "reward_terms", "move_forward"].shape
+        torch.Size([2, 2, 1])
+    """
+
+    def __init__(self, weight: float = 1.0, *, position_key: NestedKey = ("payload", "position"),
+                 destination_key: NestedKey = "destination",
+                 term_key: NestedKey = ("reward_terms", "move_forward")):
+        super().__init__(in_keys=[position_key, destination_key], term_key=term_key,
+                         team_key=TEAM_REWARD_KEY)
+        self.weight = _check_weight("MoveForwardReward", "weight", weight)
+        self.position_key, self.destination_key = position_key, destination_key
+
+    def term(self, tensordict, next_tensordict):
+        destination = next_tensordict.get(self.destination_key)
+        before = (tensordict.get(self.position_key) - destination).norm(dim=-1, keepdim=True)
+        after = (next_tensordict.get(self.position_key) - destination).norm(dim=-1, keepdim=True)
+        return self.weight * (after < before).to(torch.float32)
+
+
+class DestinationReward(_TeamTerm):
+    """``r_d = weight * I(|p_{t+1} - p_d| < radius)``: the payload is at its destination.
+
+    When arrival ends the episode (as in :class:`~torchrl_collab.envs.TransportEnv`),
+    the per-step indicator pays once, and a team that earns ``r_f`` for every step
+    of progress then earns more by approaching ever more slowly than by arriving:
+    every step it delays pays ``w_f``. ``hold_steps`` removes that incentive: set to
+    the env's step limit, the arrival step pays ``weight * (hold_steps - t)`` (with
+    ``t`` the steps elapsed before it), which is what the indicator would have paid
+    had the team held the destination until truncation. Arriving one step earlier
+    is then worth ``w_d - w_f`` more.
+
+    Keyword Args:
+        weight: ``w_d`` (10 in the paper).
+        radius: the arrival radius ``b``, in m.
+        hold_steps: see above; ``None`` pays the plain indicator.
+        position_key, destination_key: as in :class:`MoveForwardReward`.
+        step_count_key: steps elapsed, ``[*B, 1]`` (read with ``hold_steps``).
+        term_key: where the term is written.
+    """
+
+    def __init__(self, weight: float = 10.0, radius: float = 0.5, *,
+                 hold_steps: int | None = None,
+                 position_key: NestedKey = ("payload", "position"),
+                 destination_key: NestedKey = "destination",
+                 step_count_key: NestedKey = "step_count",
+                 term_key: NestedKey = ("reward_terms", "destination")):
+        in_keys = [position_key, destination_key] + ([step_count_key] if hold_steps else [])
+        super().__init__(in_keys=in_keys, term_key=term_key, team_key=TEAM_REWARD_KEY)
+        self.weight = _check_weight("DestinationReward", "weight", weight)
+        if not float(radius) > 0:
+            raise ValueError(f"DestinationReward: radius must be > 0, got {radius}")
+        if hold_steps is not None and (int(hold_steps) != hold_steps or hold_steps < 1):
+            raise ValueError(f"DestinationReward: hold_steps must be None or an integer >= 1, "
+                             f"got {hold_steps}")
+        self.radius, self.hold_steps = float(radius), hold_steps
+        self.position_key, self.destination_key = position_key, destination_key
+        self.step_count_key = step_count_key
+
+    def term(self, tensordict, next_tensordict):
+        distance = (next_tensordict.get(self.position_key)
+                    - next_tensordict.get(self.destination_key)).norm(dim=-1, keepdim=True)
+        inside = (distance < self.radius).to(torch.float32)
+        if self.hold_steps is None:
+            return self.weight * inside
+        elapsed_before = next_tensordict.get(self.step_count_key).to(torch.float32) - 1
+        return self.weight * inside * (self.hold_steps - elapsed_before).clamp_min(1)
+
+
+class OpposingCommandCost(_TeamTerm):
+    """``c_m = weight * I(a_l^a * a_l^b < 0)``: the robots push the payload apart or together.
+
+    ``a_l^i`` is robot ``i``'s commanded linear velocity projected on the link
+    between the two robots (the line through their centres at the time of the
+    command). With more than two robots the cost sums over every pair.
+
+    Keyword Args:
+        weight: ``w_m`` (1 in the paper).
+        command_key: the world-frame commanded linear velocities, ``[*B, n, 2]``
+            (read from ``"next"``: the command applied during the step).
+        position_key: the robots' centres, ``[*B, n, 2]``, read at the step's start.
+        term_key: where the term is written.
+    """
+
+    def __init__(self, weight: float = 1.0, *,
+                 command_key: NestedKey = ("agents", "linear_command"),
+                 position_key: NestedKey = ("agents", "position"),
+                 term_key: NestedKey = ("cost_terms", "opposing_command")):
+        super().__init__(in_keys=[command_key, position_key], term_key=term_key,
+                         team_key=TEAM_COST_KEY)
+        self.weight = _check_weight("OpposingCommandCost", "weight", weight)
+        self.command_key, self.position_key = command_key, position_key
+        self._pairs: dict[int, torch.Tensor] = {}
+
+    def _pair_index(self, n: int, device) -> torch.Tensor:
+        if n not in self._pairs:
+            self._pairs[n] = torch.tensor(list(itertools.combinations(range(n), 2)),
+                                          dtype=torch.long).reshape(-1, 2)
+        return self._pairs[n].to(device)
+
+    def term(self, tensordict, next_tensordict):
+        command = next_tensordict.get(self.command_key)
+        position = tensordict.get(self.position_key)
+        pairs = self._pair_index(position.shape[-2], position.device)
+        first, second = pairs[:, 0], pairs[:, 1]
+        link = position[..., second, :] - position[..., first, :]  # [*B, P, 2]
+        along_first = (command[..., first, :] * link).sum(-1)
+        along_second = (command[..., second, :] * link).sum(-1)
+        # the link's length scales both projections alike: the sign is what counts
+        opposing = (along_first * along_second < 0).to(torch.float32)
+        return self.weight * opposing.sum(-1, keepdim=True)
+
+
+class CollisionCost(_TeamTerm):
+    """``c_c = weight * sum_i I(o_i > 0)`` over all collision points.
+
+    By default the points are the robots' four quadrant points each and the
+    payload's point(s), so ``h = 4 n + 1`` for a rod.
+
+    Keyword Args:
+        weight: ``w_c`` (5 in the paper).
+        collision_keys: entries whose every element is a collision point
+            reading (``> 0``: in contact), each ``[*B, ...]``.
+        term_key: where the term is written.
+    """
+
+    def __init__(self, weight: float = 5.0, *,
+                 collision_keys: Sequence[NestedKey] = (("agents", "collision"),
+                                                        ("payload", "collision")),
+                 term_key: NestedKey = ("cost_terms", "collision")):
+        if not collision_keys:
+            raise ValueError("CollisionCost: collision_keys must name at least one entry")
+        super().__init__(in_keys=list(collision_keys), term_key=term_key, team_key=TEAM_COST_KEY)
+        self.weight = _check_weight("CollisionCost", "weight", weight)
+        self.collision_keys = list(collision_keys)
+
+    def term(self, tensordict, next_tensordict):
+        batch_dims = len(_batch_shape(next_tensordict, self.team_key))
+        count = 0
+        for key in self.collision_keys:
+            points = next_tensordict.get(key)
+            count = count + (points > 0).flatten(batch_dims).sum(-1, keepdim=True)
+        return self.weight * count.to(torch.float32)
+
+
+class CostPenalty(Transform):
+    """Folds the cost into the reward, ``r <- r - coeff * c``, for the reward-only baselines.
+
+    Place it after the cost terms. The cost entry itself is left as it is, so the
+    same metrics can be logged for every method.
+
+    Args:
+        coeff: the penalty weight (>= 0).
+
+    Examples:
+        >>> CostPenalty(-1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: CostPenalty: coeff must be a finite number >= 0, got -1.0
+    """
+
+    def __init__(self, coeff: float = 1.0, *, reward_key: NestedKey = TEAM_REWARD_KEY,
+                 cost_key: NestedKey = TEAM_COST_KEY):
+        super().__init__(in_keys=[cost_key], out_keys=[reward_key])
+        self.coeff = _check_weight("CostPenalty", "coeff", coeff)
+        self.reward_key, self.cost_key = reward_key, cost_key
+
+    def _step(self, tensordict, next_tensordict):
+        reward = next_tensordict.get(self.reward_key)
+        cost = next_tensordict.get(self.cost_key)
+        return next_tensordict.set(self.reward_key, reward - self.coeff * cost.to(reward.dtype))
+
+    def forward(self, tensordict):
+        raise RuntimeError("CostPenalty works inside a TransformedEnv.")
+
+
+class EpisodeMetrics(Transform):
+    """Running episode metrics under ``"episode"``; at a ``done`` step they are the episode's.
+
+    Entries (``[*B, 1]``): ``reward`` and ``cost`` (sums of the team signals),
+    ``collided`` (any collision point in contact, robots' or payload's),
+    ``arrived`` (the episode terminated), ``straightness`` (payload displacement
+    along the start-to-destination direction / payload path length; 0 before
+    the payload moves), ``duration_s`` (seconds elapsed; at the end of an
+    episode that did not arrive, the full horizon ``max_steps * control_dt``, as
+    in the paper's Table II), ``length`` (steps) and ``physics_failure``.
+    ``start_position`` and ``path_length`` are carried to compute straightness.
+
+    Like :class:`~torchrl.envs.transforms.RewardSum`, the values travel in the
+    tensordict from step to step, so nothing is kept in the transform.
+
+    Keyword Args:
+        control_dt: seconds per step.
+        max_steps: the step limit.
+        position_key, destination_key, collision_keys: the payload centre, the
+            destination and the collision-point entries.
+
+    Examples:
+        >>> from torchrl_collab.envs import make_env
+        >>> env = make_env("gate", num_envs=2, seed=0)
+        >>> td = env.rollout(3)
+        >>> td["next", "episode", "duration_s"][:, -1].squeeze(-1).tolist()
+        [0.5249999761581421, 0.5249999761581421]
+    """
+
+    FLOAT_KEYS = ("reward", "cost", "straightness", "duration_s", "path_length")
+    BOOL_KEYS = ("collided", "arrived", "physics_failure")
+
+    def __init__(self, *, control_dt: float, max_steps: int,
+                 position_key: NestedKey = ("payload", "position"),
+                 destination_key: NestedKey = "destination",
+                 collision_keys: Sequence[NestedKey] = (("agents", "collision"),
+                                                        ("payload", "collision")),
+                 reward_key: NestedKey = TEAM_REWARD_KEY, cost_key: NestedKey = TEAM_COST_KEY):
+        if not control_dt > 0:
+            raise ValueError(f"EpisodeMetrics: control_dt must be > 0, got {control_dt}")
+        if int(max_steps) != max_steps or max_steps < 1:
+            raise ValueError(f"EpisodeMetrics: max_steps must be an integer >= 1, got {max_steps}")
+        super().__init__(in_keys=[position_key, destination_key, reward_key, cost_key,
+                                  *collision_keys])
+        self.control_dt, self.max_steps = float(control_dt), int(max_steps)
+        self.position_key, self.destination_key = position_key, destination_key
+        self.collision_keys = list(collision_keys)
+        self.reward_key, self.cost_key = reward_key, cost_key
+
+    def _fresh(self, position: torch.Tensor) -> dict:
+        shape = position.shape[:-1]
+        zeros = torch.zeros(*shape, 1, device=position.device)
+        out = {k: zeros.clone() for k in self.FLOAT_KEYS}
+        out.update({k: torch.zeros(*shape, 1, dtype=torch.bool, device=position.device)
+                    for k in self.BOOL_KEYS})
+        out["length"] = torch.zeros(*shape, 1, dtype=torch.int64, device=position.device)
+        out["start_position"] = position.clone()
+        return out
+
+    def _reset(self, tensordict, tensordict_reset):
+        # Written for every env; for a partial reset, TorchRL keeps the running
+        # values of the envs that are not reset.
+        for key, value in self._fresh(tensordict_reset.get(self.position_key)).items():
+            tensordict_reset.set(("episode", key), value)
+        return tensordict_reset
+
+    def _step(self, tensordict, next_tensordict):
+        position = next_tensordict.get(self.position_key)
+        if ("episode", "length") in tensordict.keys(True):
+            before = {k: tensordict.get(("episode", k)) for k in
+                      (*self.FLOAT_KEYS, *self.BOOL_KEYS, "length", "start_position")}
+        else:  # a step from a tensordict that did not come from reset()
+            before = self._fresh(tensordict.get(self.position_key))
+        batch_dims = position.ndim - 1
+        team = next_tensordict.get(self.reward_key)
+        reward = team.mean(-2)
+        cost = next_tensordict.get(self.cost_key).mean(-2)
+        touched = torch.zeros_like(before["collided"])
+        for key in self.collision_keys:
+            touched |= (next_tensordict.get(key) > 0).flatten(batch_dims).any(-1, keepdim=True)
+        step = (position - tensordict.get(self.position_key)).norm(dim=-1, keepdim=True)
+        path_length = before["path_length"] + step
+        start = before["start_position"]
+        goal = next_tensordict.get(self.destination_key) - start
+        direction = goal / goal.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        along = ((position - start) * direction).sum(-1, keepdim=True)
+        straightness = torch.where(path_length > 1e-9, along / path_length.clamp_min(1e-9),
+                                   torch.zeros_like(along))
+        length = before["length"] + 1
+        arrived = next_tensordict.get("terminated")
+        done = next_tensordict.get("done")
+        elapsed = length.to(torch.float32) * self.control_dt
+        horizon = torch.full_like(elapsed, self.max_steps * self.control_dt)
+        failure = next_tensordict.get("physics_failure", torch.zeros_like(arrived))
+        values = {
+            "reward": before["reward"] + reward,
+            "cost": before["cost"] + cost,
+            "collided": before["collided"] | touched,
+            "arrived": arrived.clone(),
+            "straightness": straightness,
+            "duration_s": torch.where(done & ~arrived, horizon, elapsed),
+            "path_length": path_length,
+            "length": length,
+            "physics_failure": before["physics_failure"] | failure,
+            "start_position": start.clone(),
+        }
+        for key, value in values.items():
+            next_tensordict.set(("episode", key), value)
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape, device = observation_spec.shape, observation_spec.device
+        leaves = {k: Unbounded((*shape, 1), device=device) for k in self.FLOAT_KEYS}
+        leaves.update({k: Categorical(2, (*shape, 1), dtype=torch.bool, device=device)
+                       for k in self.BOOL_KEYS})
+        leaves["length"] = Unbounded((*shape, 1), dtype=torch.int64, device=device)
+        leaves["start_position"] = Unbounded((*shape, 2), device=device)
+        observation_spec["episode"] = Composite(leaves, shape=shape, device=device)
+        return observation_spec
+
+    def forward(self, tensordict):
+        raise RuntimeError("EpisodeMetrics works inside a TransformedEnv.")

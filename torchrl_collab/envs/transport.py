@@ -1,0 +1,492 @@
+"""``TransportEnv``: robots carrying a rigid payload through a scene, batched in MuJoCo.
+
+All ``num_envs`` simulations run in one process through :class:`mujoco.batch.Batch`
+(C threads, GIL released): one call advances every simulation by ``frame_skip``
+physics substeps and records the contact sensors at each substep, so a contact
+that lasts a single substep still counts. Observations are computed with torch
+on zero-copy views of MuJoCo's state rows; no per-env Python loop runs in
+:meth:`~TransportEnv.step` or in a partial :meth:`~TransportEnv.reset`.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import mujoco
+import mujoco.batch
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_collab.envs._mjcf import mjcf
+from torchrl_collab.envs.controllers import LowLevelController, PlanarVelocityController
+from torchrl_collab.envs.scenes import TransportScene, make_scene
+from torchrl_collab.envs.team import (
+    TeamSpec,
+    add_collision_sensors,
+    add_range_sensors,
+    add_team,
+)
+
+#: Features of one robot's observation block, in order (``F = 15 + range_rays``).
+ROBOT_FEATURES = (
+    "destination_x", "destination_y", "x", "y", "last_x", "last_y", "vx", "vy",
+    "yaw_rate", "cos_yaw", "sin_yaw", "point0", "point1", "point2", "point3",
+)
+
+
+class TransportEnv(EnvBase):
+    """A team of planar robots carrying a rigid payload to a destination, ``num_envs`` at once.
+
+    The robots (group ``"agents"``) track body-frame velocity commands through a
+    :class:`~torchrl_collab.envs.controllers.LowLevelController`; the payload
+    (a 1.2 m rod for two robots) rides on a rotating platform at each robot's
+    centre. The episode ends with *termination* when the payload centre comes
+    within ``arrival_radius`` of the destination, and with *truncation* after
+    ``max_steps`` control steps (or after a physics failure, see below).
+
+    The env itself emits zero reward and zero cost: the paper's terms are
+    transforms (:mod:`torchrl_collab.envs.transforms`), and
+    :func:`~torchrl_collab.envs.make_env` composes them.
+
+    Layout (``B = num_envs``, ``n = n_agents``, ``F = 15 + range_rays``):
+
+    - ``("agents", "action")``: ``[B, n, 3]``, body-frame target ``(vx, vy, yaw
+      rate)`` in m/s and rad/s, bounded by the action spec (the robot's
+      :class:`~torchrl_collab.envs.team.RobotSpec`). Out-of-range actions are
+      clipped to the bounds; a NaN or infinite action raises ``ValueError``
+      naming the env indices.
+    - ``("agents", "observation")``: ``[B, n, n * F]``: the robot's own block
+      first, then its partners' blocks in cyclic order (robot ``i`` sees
+      ``i, i+1, ..., i-1``). A block is :data:`ROBOT_FEATURES` (the paper's list:
+      destination, position, last position, linear velocity, yaw rate, yaw as
+      cos/sin, the four collision points as 0/1), then the range readings in m.
+      Positions and velocities are in the world frame, in m and m/s.
+    - ``"state"``: ``[B, n * F + 5]``: every robot's block in robot order, the
+      payload's ``(x, y, cos yaw, sin yaw)`` and the elapsed fraction of the
+      step limit (truncation is then predictable for a critic).
+    - Raw quantities for transforms: ``("agents", "position")`` ``[B, n, 2]``,
+      ``("agents", "velocity")`` ``[B, n, 2]``, ``("agents", "yaw")`` ``[B, n, 1]``,
+      ``("agents", "collision")`` ``[B, n, 4]`` (1 where a collision point touched
+      an obstacle during the step), ``("agents", "linear_command")`` ``[B, n, 2]``
+      (the applied (vx, vy) command rotated into the world frame),
+      ``("payload", "position")`` ``[B, 2]``, ``("payload", "yaw")`` ``[B, 1]``,
+      ``("payload", "collision")`` ``[B, 1]``, ``"destination"`` ``[B, 2]``,
+      ``"step_count"`` ``[B, 1]`` and ``"physics_failure"`` ``[B, 1]``.
+    - ``("agents", "reward")`` (reward spec) and ``("agents", "cost")``
+      (observation spec, since two reward keys would make ``env.reward_key``
+      ambiguous): ``[B, n, 1]``, zero here.
+    - ``"done"``, ``"terminated"``, ``"truncated"``: ``[B, 1]``.
+
+    At reset the payload centre is drawn uniformly in the scene's start region,
+    its heading uniformly in the scene's ``heading_range`` (any heading by
+    default, so the team often starts side by side) and each robot's heading in
+    its ``robot_yaw_range``; scenes with movable obstacles draw a new layout.
+
+    Physics failures (a MuJoCo error or warning, or a non-finite state) in some
+    simulations restore those simulations to their state before the step,
+    report ``physics_failure`` and truncate them; the rest of the batch is
+    unaffected and no NaN reaches the observations.
+
+    Args:
+        scene: a scene name (``"gate"``, ``"gate_narrow"``, ``"corridor"``,
+            ``"forest"``) or a :class:`~torchrl_collab.envs.scenes.TransportScene`.
+
+    Keyword Args:
+        num_envs: number of simulations.
+        seed: seed of the reset sampler; ``None`` draws one from torch's global RNG.
+        device: device of the returned tensors (physics runs on the CPU).
+        max_steps: control steps before truncation (200 in the paper).
+        control_dt: seconds per control step (0.175 s: 200 steps are 35 s).
+        physics_timestep: MuJoCo timestep; ``control_dt`` must be a multiple.
+        num_threads: MuJoCo batch threads (``None``: all CPUs).
+        team: the :class:`~torchrl_collab.envs.team.TeamSpec` (two Go2-sized
+            robots and a 1.2 m rod by default).
+        controller: the low-level controller (a :class:`PlanarVelocityController` by default).
+        arrival_radius: the paper's ``b``, in m.
+        range_rays: range finders per robot (``None``: the scene's default).
+        range_cutoff: range finders' maximum distance, in m.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_collab.envs import TransportEnv
+        >>> env = TransportEnv("gate", num_envs=4, seed=0)
+        >>> td = env.rollout(3)
+        >>> td["agents", "observation"].shape
+        torch.Size([4, 3, 2, 30])
+        >>> env.frame_skip, env.n_agents
+        (10, 2)
+    """
+
+    batch_locked = True
+    # ``frame_skip`` is native here (physics substeps per control step): tell
+    # EnvBase not to wrap the env in a FrameSkipTransform that repeats actions.
+    _has_frame_skip = True
+
+    def __init__(
+        self,
+        scene: str | TransportScene = "gate",
+        *,
+        num_envs: int,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+        max_steps: int = 200,
+        control_dt: float = 0.175,
+        physics_timestep: float = 0.0175,
+        num_threads: int | None = None,
+        team: TeamSpec | None = None,
+        controller: LowLevelController | None = None,
+        arrival_radius: float = 0.5,
+        range_rays: int | None = None,
+        range_cutoff: float = 3.0,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        if not physics_timestep > 0:
+            raise ValueError(f"physics_timestep must be > 0, got {physics_timestep}")
+        frame_skip = round(control_dt / physics_timestep)
+        if frame_skip < 1 or abs(frame_skip * physics_timestep - control_dt) > 1e-9:
+            raise ValueError(
+                f"control_dt must be a positive multiple of physics_timestep={physics_timestep}, "
+                f"got {control_dt}")
+        if not arrival_radius > 0:
+            raise ValueError(f"arrival_radius must be > 0, got {arrival_radius}")
+        if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
+            raise ValueError(f"num_threads must be None or an integer >= 1, got {num_threads!r}")
+        self.scene = make_scene(scene)
+        self.team = team if team is not None else TeamSpec()
+        self.controller = controller if controller is not None else PlanarVelocityController()
+        self.range_rays = self.scene.range_rays if range_rays is None else int(range_rays)
+        if self.range_rays < 0:
+            raise ValueError(f"range_rays must be >= 0, got {range_rays}")
+        if not range_cutoff > 0:
+            raise ValueError(f"range_cutoff must be > 0, got {range_cutoff}")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self.n_agents = self.team.n_robots
+        self.max_steps = max_steps
+        self.control_dt = control_dt
+        self.frame_skip = frame_skip
+        self.arrival_radius = arrival_radius
+        self.range_cutoff = range_cutoff
+
+        self.mjcf_model = self._build_mjcf(physics_timestep)
+        self.mj_model = mujoco.MjModel.from_xml_string(
+            self.mjcf_model.to_xml_string(), self.mjcf_model.get_assets())
+        self.batch = mujoco.batch.Batch(self.mj_model, num_envs, nthread=num_threads or 0)
+        self._bind()
+        self._make_specs()
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_(2**62))
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------------ model
+    def _build_mjcf(self, timestep: float):
+        root = mjcf.RootElement(model=f"transport_{self.scene.name}")
+        root.compiler.angle = "radian"
+        root.option.timestep = timestep
+        # implicitfast keeps stiff velocity actuators stable at a coarse timestep
+        root.option.integrator = "implicitfast"
+        root.option.flag.gravity = "disable"  # planar: nothing moves along z
+        x0, x1, y0, y1 = self.scene.bounds
+        root.worldbody.add("geom", name="floor", type="plane", contype=0, conaffinity=0,
+                           pos=[(x0 + x1) / 2, (y0 + y1) / 2, 0],
+                           size=[(x1 - x0) / 2 + 1, (y1 - y0) / 2 + 1, 0.1],
+                           rgba=[0.92, 0.92, 0.92, 1])
+        self._movable_names = self.scene.add_to(root)
+        add_team(root, self.team, self.controller)
+        self._point_names = add_collision_sensors(root, self.team)
+        if self.range_rays:
+            add_range_sensors(root, self.team, self.range_rays, self.range_cutoff)
+        return root
+
+    def _bind(self):
+        model, batch, n = self.mj_model, self.batch, self.n_agents
+
+        def qadr(name):
+            return int(model.joint(name).qposadr[0])
+
+        def vadr(name):
+            return int(model.joint(name).dofadr[0])
+
+        self._robot_xy_q = torch.tensor(
+            [[qadr(f"robot{i}_x"), qadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
+        self._robot_yaw_q = torch.tensor([qadr(f"robot{i}_yaw") for i in range(n)])
+        self._robot_xy_v = torch.tensor(
+            [[vadr(f"robot{i}_x"), vadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
+        self._robot_yaw_v = torch.tensor([vadr(f"robot{i}_yaw") for i in range(n)])
+        self._payload_q = torch.tensor(
+            [qadr("payload_x"), qadr("payload_y"), qadr("payload_yaw")])
+        sensors = [int(model.sensor(f"{p}_contact").adr[0]) for p in self._point_names]
+        self._robot_points = torch.tensor(sensors[: 4 * n])
+        self._payload_points = torch.tensor(sensors[4 * n:])
+        self._ray_adr = torch.tensor(
+            [int(model.sensor(f"robot{i}_ray{r}").adr[0])
+             for i in range(n) for r in range(self.range_rays)], dtype=torch.long)
+
+        self.controller.bind(batch, model, n)
+        self._qpos = torch.from_numpy(batch.bind("qpos"))
+        self._qvel = torch.from_numpy(batch.bind("qvel"))
+        self._sensordata = _read_only_tensor(batch.bind("sensordata"))
+        self._state_np = batch.state
+        self._saved_state = np.empty_like(self._state_np)
+        self._warning_np = batch.warning
+        self._record = {"sensordata": np.zeros(
+            (self.num_envs, self.frame_skip, model.nsensordata), dtype=np.float64)}
+        self._recorded = torch.from_numpy(self._record["sensordata"])
+        if self._movable_names:
+            geom_pos = torch.from_numpy(batch.expand("geom_pos"))
+            self._geom_pos = geom_pos
+            self._movable_ids = torch.tensor([model.geom(g).id for g in self._movable_names])
+
+        B = self.num_envs
+        self._anchors = torch.as_tensor(self.team.anchors(), dtype=torch.float64)
+        bounds = torch.as_tensor(self.team.robot.command_bounds, dtype=torch.float32)
+        self._command_high = bounds.expand(n, 3)
+        self._destination_f32 = torch.tensor(self.scene.destination, dtype=torch.float32)
+        self._step_count = torch.zeros(B, 1, dtype=torch.int64)
+        self._last_position = torch.zeros(B, n, 2)
+        self._collision = torch.zeros(B, n, 4)
+        self._payload_collision = torch.zeros(B, 1)
+        # robot i's observation lists robots i, i+1, ..., i-1
+        self._cyclic = (torch.arange(n)[:, None] + torch.arange(n)[None, :]) % n
+        self._features = len(ROBOT_FEATURES) + self.range_rays
+
+    def _make_specs(self):
+        B, n, F = self.num_envs, self.n_agents, self._features
+        dev = self.device
+        high = self._command_high
+        agents_obs = Composite(
+            observation=Unbounded((B, n, n * F), device=dev),
+            position=Unbounded((B, n, 2), device=dev),
+            velocity=Unbounded((B, n, 2), device=dev),
+            yaw=Unbounded((B, n, 1), device=dev),
+            collision=Bounded(0.0, 1.0, (B, n, 4), device=dev),
+            linear_command=Unbounded((B, n, 2), device=dev),
+            cost=Unbounded((B, n, 1), device=dev),
+            shape=(B, n), device=dev,
+        )
+        self.observation_spec = Composite(
+            agents=agents_obs,
+            payload=Composite(
+                position=Unbounded((B, 2), device=dev),
+                yaw=Unbounded((B, 1), device=dev),
+                collision=Bounded(0.0, 1.0, (B, 1), device=dev),
+                shape=(B,), device=dev,
+            ),
+            state=Unbounded((B, n * F + 5), device=dev),
+            destination=Unbounded((B, 2), device=dev),
+            step_count=Bounded(0, self.max_steps, (B, 1), dtype=torch.int64, device=dev),
+            physics_failure=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
+            shape=(B,), device=dev,
+        )
+        self.action_spec = Composite(
+            agents=Composite(
+                action=Bounded(-high.expand(B, n, 3), high.expand(B, n, 3), (B, n, 3), device=dev),
+                shape=(B, n), device=dev,
+            ),
+            shape=(B,), device=dev,
+        )
+        self.reward_spec = Composite(
+            agents=Composite(reward=Unbounded((B, n, 1), device=dev), shape=(B, n), device=dev),
+            shape=(B,), device=dev,
+        )
+        self.done_spec = Composite(
+            done=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
+            shape=(B,), device=dev,
+        )
+
+    # --------------------------------------------------------------- seeding
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator = torch.Generator().manual_seed(int(seed))
+
+    # ----------------------------------------------------------------- reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            ids = torch.arange(self.num_envs)
+        else:
+            ids = reset.reshape(self.num_envs, -1).any(-1).nonzero().squeeze(-1).cpu()
+        if len(ids):
+            self._place(ids)
+        return self._observe(reset_ids=ids)
+
+    def _place(self, ids: torch.Tensor) -> None:
+        """Reset simulations ``ids`` to fresh random initial states."""
+        k, n, gen = len(ids), self.n_agents, self._generator
+        ids_np = ids.numpy()
+        self.batch.reset(ids_np, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        centre = self.scene.start.sample(k, gen)
+        heading = _uniform((k,), self.scene.heading_range, gen)
+        yaw = _uniform((k, n), self.scene.robot_yaw_range, gen)
+        cos, sin = heading.cos()[:, None], heading.sin()[:, None]
+        ax, ay = self._anchors[:, 0], self._anchors[:, 1]
+        robots = torch.stack([centre[:, :1] + cos * ax - sin * ay,
+                              centre[:, 1:] + sin * ax + cos * ay], -1)  # [k, n, 2]
+        rows = ids[:, None]
+        self._qpos[rows, self._robot_xy_q] = robots.reshape(k, -1)
+        self._qpos[rows, self._robot_yaw_q] = yaw
+        self._qpos[rows, self._payload_q] = torch.cat([centre, heading[:, None]], -1)
+        if self._movable_names:
+            layout = self.scene.sample_layout(k, gen)
+            self._geom_pos[rows, self._movable_ids, :2] = layout
+        self.batch.forward(ids_np)
+        self._step_count[ids] = 0
+        self._last_position[ids] = robots.to(torch.float32)
+        self._collision[ids] = self._robot_contacts(self._sensordata[ids])
+        self._payload_collision[ids] = self._payload_contacts(self._sensordata[ids])
+
+    # ------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(("agents", "action"))
+        if action.shape[-3:] != (self.num_envs, self.n_agents, 3):
+            raise ValueError(
+                f"('agents', 'action') must have shape {[self.num_envs, self.n_agents, 3]}, "
+                f"got {list(action.shape)}")
+        finite = torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
+        if not bool(finite.all()):
+            bad = (~finite).nonzero().squeeze(-1).tolist()
+            raise ValueError(f"non-finite ('agents', 'action') in envs {bad}")
+        command = action.to("cpu", torch.float32).clamp(-self._command_high, self._command_high)
+        yaw = self._qpos[:, self._robot_yaw_q]
+        self.controller.apply(command)
+        self._last_position.copy_(self._qpos[:, self._robot_xy_q].view(-1, self.n_agents, 2))
+
+        np.copyto(self._saved_state, self._state_np)
+        warnings_before = self._warning_np[:, :, 1].sum(-1)
+        failed = np.zeros(self.num_envs, dtype=bool)
+        try:
+            self.controller.advance(self.batch, self.frame_skip, record=("sensordata",),
+                                    out=self._record)
+        except mujoco.batch.SimulationError as err:
+            failed[err.ids] = True
+        failed |= self._warning_np[:, :, 1].sum(-1) > warnings_before
+        failed |= ~np.isfinite(self._state_np).all(-1)
+        if failed.any():
+            self._recover(np.flatnonzero(failed))
+
+        contacts = self._recorded.amax(1)  # any contact during the step's substeps
+        self._collision.copy_(self._robot_contacts(contacts))
+        self._payload_collision.copy_(self._payload_contacts(contacts))
+        self._step_count += 1
+        c, s = yaw.cos().to(torch.float32), yaw.sin().to(torch.float32)
+        linear_command = torch.stack([c * command[..., 0] - s * command[..., 1],
+                                      s * command[..., 0] + c * command[..., 1]], -1)
+        return self._observe(linear_command=linear_command, failed=torch.from_numpy(failed)[:, None])
+
+    def _recover(self, ids: np.ndarray) -> None:
+        """Put failed simulations back in their state before the step.
+
+        If that state is itself broken (written from outside), draw a fresh one.
+        """
+        self._state_np[ids] = self._saved_state[ids]
+        self._warning_np[ids] = 0
+        self.batch.forward(ids)
+        self._recorded[torch.from_numpy(ids)] = 0.0
+        broken = ids[~np.isfinite(self._state_np[ids]).all(-1)]
+        if len(broken):
+            self._place(torch.from_numpy(broken))
+
+    # ------------------------------------------------------------ observing
+    def _robot_contacts(self, sensordata: torch.Tensor) -> torch.Tensor:
+        return (sensordata[:, self._robot_points] > 0).to(torch.float32).view(
+            -1, self.n_agents, 4)
+
+    def _payload_contacts(self, sensordata: torch.Tensor) -> torch.Tensor:
+        if not len(self._payload_points):
+            return torch.zeros(sensordata.shape[0], 1)
+        return (sensordata[:, self._payload_points] > 0).any(-1, keepdim=True).to(torch.float32)
+
+    def _observe(self, *, linear_command: torch.Tensor | None = None,
+                 failed: torch.Tensor | None = None,
+                 reset_ids: torch.Tensor | None = None) -> TensorDictBase:
+        B, n = self.num_envs, self.n_agents
+        # one float64 -> float32 conversion of the (small) state rows, then views
+        qpos, qvel = self._qpos.to(torch.float32), self._qvel.to(torch.float32)
+        position = qpos[:, self._robot_xy_q].view(B, n, 2)
+        yaw = qpos[:, self._robot_yaw_q].unsqueeze(-1)
+        velocity = qvel[:, self._robot_xy_v].view(B, n, 2)
+        yaw_rate = qvel[:, self._robot_yaw_v].unsqueeze(-1)
+        payload = qpos[:, self._payload_q]
+        heading = torch.cat([yaw, payload[:, 2:3, None]], 1)  # robots' yaws, then the payload's
+        cos, sin = heading.cos(), heading.sin()  # [B, n + 1, 1]
+        parts = [self._destination_f32.expand(B, n, 2), position, self._last_position,
+                 velocity, yaw_rate, cos[:, :n], sin[:, :n], self._collision]
+        if self.range_rays:
+            ranges = self._sensordata[:, self._ray_adr].to(torch.float32).view(
+                B, n, self.range_rays)
+            # a range finder reads -1 when nothing is within its cutoff
+            parts.append(torch.where(ranges < 0, self.range_cutoff, ranges))
+        blocks = torch.cat(parts, -1)  # [B, n, F]
+        observation = blocks[:, self._cyclic].reshape(B, n, -1)
+        elapsed = self._step_count.to(torch.float32) / self.max_steps
+        payload_position = payload[:, :2]
+        state = torch.cat([blocks.reshape(B, -1), payload_position, cos[:, n], sin[:, n],
+                           elapsed], -1)
+
+        zeros = torch.zeros(B, n, 1)
+        agents = {
+            "observation": observation,
+            "position": position,
+            "velocity": velocity,
+            "yaw": yaw,
+            "collision": self._collision.clone(),
+            "linear_command": linear_command if linear_command is not None
+            else torch.zeros(B, n, 2),
+            "cost": zeros,
+        }
+        out = {
+            "payload": {
+                "position": payload_position,
+                "yaw": payload[:, 2:3],
+                "collision": self._payload_collision.clone(),
+            },
+            "state": state,
+            "destination": self._destination_f32.expand(B, 2).clone(),
+            "step_count": self._step_count.clone(),
+        }
+        if reset_ids is None:
+            arrived = (payload_position - self._destination_f32).norm(
+                dim=-1, keepdim=True) < self.arrival_radius
+            terminated = arrived & ~failed
+            truncated = ((self._step_count >= self.max_steps) | failed) & ~terminated
+            agents["reward"] = zeros.clone()
+            out.update(terminated=terminated, truncated=truncated,
+                       done=terminated | truncated, physics_failure=failed)
+        else:
+            false = torch.zeros(B, 1, dtype=torch.bool)
+            out.update(terminated=false, truncated=false.clone(), done=false.clone(),
+                       physics_failure=false.clone())
+        out["agents"] = TensorDict(agents, batch_size=(B, n))
+        td = TensorDict(out, batch_size=(B,))
+        if self.device != torch.device("cpu"):
+            td = td.to(self.device, non_blocking=True)
+        return td
+
+    # --------------------------------------------------------------- helpers
+    @property
+    def obstacle_layout(self) -> torch.Tensor | None:
+        """Centres of the movable obstacles in every env, ``[num_envs, k, 2]`` (None if none)."""
+        if not self._movable_names:
+            return None
+        return self._geom_pos[:, self._movable_ids, :2].clone()
+
+
+def _read_only_tensor(array: np.ndarray) -> torch.Tensor:
+    """A zero-copy tensor over one of MuJoCo's read-only output arrays (never written)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # torch warns about read-only arrays
+        return torch.from_numpy(array)
+
+
+def _uniform(shape: tuple[int, ...], interval: tuple[float, float],
+             generator: torch.Generator) -> torch.Tensor:
+    low, high = interval
+    return low + (high - low) * torch.rand(shape, generator=generator, dtype=torch.float64)
