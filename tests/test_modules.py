@@ -1,0 +1,209 @@
+"""Actor / critic builders, the joint policy, one update on a rollout of a mock team env."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_collab.modules import (
+    AgentView,
+    ExpandAgents,
+    MultiAgentPolicy,
+    make_actor,
+    make_agent_actors,
+    make_critic,
+)
+from torchrl_collab.objectives import SequentialHAPPOUpdate
+
+torch.set_num_threads(1)
+
+
+class MockTeamEnv(EnvBase):
+    """A team of point robots: the TransportEnv key layout, trivial dynamics.
+
+    Reward and cost are team signals broadcast per agent; cost lives in the
+    observation spec. An env terminates when its state leaves a box and is
+    truncated at ``max_steps``; both reset only that env.
+    """
+
+    def __init__(self, num_envs=4, n_agents=3, obs_dim=5, state_dim=6, max_steps=5):
+        super().__init__(batch_size=[num_envs])
+        B, n = num_envs, n_agents
+        self.n_agents, self.obs_dim, self.state_dim, self.max_steps = (
+            n,
+            obs_dim,
+            state_dim,
+            max_steps,
+        )
+        self.full_observation_spec = Composite(
+            agents=Composite(
+                observation=Unbounded((B, n, obs_dim)), cost=Unbounded((B, n, 1)), shape=(B, n)
+            ),
+            state=Unbounded((B, state_dim)),
+            shape=(B,),
+        )
+        self.full_action_spec = Composite(
+            agents=Composite(action=Bounded(-1.0, 1.0, (B, n, 3)), shape=(B, n)), shape=(B,)
+        )
+        self.full_reward_spec = Composite(
+            agents=Composite(reward=Unbounded((B, n, 1)), shape=(B, n)), shape=(B,)
+        )
+        self.full_done_spec = Composite(
+            done=Categorical(2, (B, 1), dtype=torch.bool),
+            terminated=Categorical(2, (B, 1), dtype=torch.bool),
+            truncated=Categorical(2, (B, 1), dtype=torch.bool),
+            shape=(B,),
+        )
+        self._state = torch.zeros(B, state_dim)
+        self._t = torch.zeros(B, dtype=torch.long)
+
+    def _observe(self, done, terminated, truncated, reward=None, cost=None):
+        B, n = self.batch_size[0], self.n_agents
+        obs = (
+            self._state[:, None, : self.obs_dim].expand(B, n, self.obs_dim)
+            + torch.arange(n)[None, :, None]
+        )
+        out = {
+            ("agents", "observation"): obs.clone(),
+            ("agents", "cost"): torch.zeros(B, n, 1) if cost is None else cost,
+            "state": self._state.clone(),
+            "done": done,
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        if reward is not None:
+            out[("agents", "reward")] = reward
+        return TensorDict(out, self.batch_size)
+
+    def _reset(self, tensordict=None):
+        mask = torch.ones(self.batch_size[0], dtype=torch.bool)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(-1)
+        self._state[mask] = 0.1 * torch.randn(int(mask.sum()), self.state_dim)
+        self._t[mask] = 0
+        false = torch.zeros(self.batch_size[0], 1, dtype=torch.bool)
+        return self._observe(false, false.clone(), false.clone())
+
+    def _step(self, tensordict):
+        action = tensordict["agents", "action"].clamp(-1, 1)
+        B, n = self.batch_size[0], self.n_agents
+        self._state[:, :3] += 0.3 * action.mean(1)
+        self._t += 1
+        team_reward = -self._state[:, :2].norm(dim=-1, keepdim=True)
+        team_cost = (action[:, 0, :1] * action[:, 1, :1] < 0).float()  # opposite commands
+        terminated = (self._state.abs() > 1.0).any(-1, keepdim=True)
+        truncated = (self._t >= self.max_steps).unsqueeze(-1) & ~terminated
+        return self._observe(
+            terminated | truncated,
+            terminated,
+            truncated,
+            reward=team_reward[:, None].expand(B, n, 1).clone(),
+            cost=team_cost[:, None].expand(B, n, 1).clone(),
+        )
+
+    def _set_seed(self, seed):
+        torch.manual_seed(seed)
+
+
+def test_builders_from_an_env_make_independent_orthogonal_actors():
+    env = MockTeamEnv(n_agents=3)
+    policy = make_agent_actors(env)
+    assert len(policy) == 3 and policy.views == tuple(AgentView("agents", i) for i in range(3))
+    params = [list(a.parameters()) for a in policy.actors]
+    pointers = {p.data_ptr() for ps in params for p in ps}
+    assert len(pointers) == sum(len(ps) for ps in params)  # no tensor shared between agents
+    linears = [m for m in policy.actors[0].modules() if isinstance(m, torch.nn.Linear)]
+    first, last = linears[0].weight, linears[-1].weight  # [128, 5], [3, 128]
+    torch.testing.assert_close(
+        first.T @ first, 2.0 * torch.eye(5), atol=1e-4, rtol=0
+    )  # relu gain^2 = 2
+    torch.testing.assert_close(
+        last @ last.T, 1e-4 * torch.eye(3), atol=1e-7, rtol=0
+    )  # output gain 0.01
+    td = policy.actors[0](TensorDict({"observation": torch.randn(2, 5)}, [2]))
+    torch.testing.assert_close(
+        td["scale"], torch.full((2, 3), 0.5)
+    )  # state-independent initial std
+    critic = make_critic(env, value_key="cost_value")
+    assert critic(env.reset())["cost_value"].shape == (4, 1)
+
+
+def test_joint_policy_runs_each_agent_on_its_own_observation():
+    torch.manual_seed(0)
+    actors = [make_actor(4, 2, num_cells=[8]) for _ in range(2)]
+    policy = MultiAgentPolicy(actors, [AgentView("agents", 0), AgentView("agents", 1)])
+    obs = torch.randn(5, 2, 4)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = policy(TensorDict({("agents", "observation"): obs}, [5]))
+    for i, actor in enumerate(actors):
+        expected = actor(TensorDict({"observation": obs[:, i]}, [5]))
+        torch.testing.assert_close(td["agents", "action"][:, i], expected["loc"])
+        torch.testing.assert_close(
+            td["agents", "action_log_prob"][:, i], expected["action_log_prob"]
+        )
+    assert ("agents", "action") in policy.out_keys and ("agents", "observation") in policy.in_keys
+
+
+def test_heterogeneous_groups_from_specs_and_policy_errors():
+    obs = Composite(
+        robot_a=Composite(observation=Unbounded((7,))),
+        robot_b=Composite(observation=Unbounded((4,))),
+    )
+    act = Composite(
+        robot_a=Composite(action=Unbounded((2,))), robot_b=Composite(action=Unbounded((3,)))
+    )
+    policy = make_agent_actors(
+        observation_spec=obs, action_spec=act, group=["robot_a", "robot_b"], num_cells=[8]
+    )
+    td = policy(
+        TensorDict(
+            {
+                ("robot_a", "observation"): torch.randn(6, 7),
+                ("robot_b", "observation"): torch.randn(6, 4),
+            },
+            [6],
+        )
+    )
+    assert td["robot_a", "action"].shape == (6, 2) and td["robot_b", "action"].shape == (6, 3)
+    with pytest.raises(ValueError, match="one view per agent"):
+        MultiAgentPolicy([make_actor(4, 2)], [AgentView("agents", 0), AgentView("agents", 1)])
+    with pytest.raises(ValueError, match="exactly once"):
+        MultiAgentPolicy(
+            [make_actor(4, 2), make_actor(4, 2)], [AgentView("agents", 0), AgentView("agents", 0)]
+        )
+    with pytest.raises(ValueError, match="index"):
+        AgentView("agents", -1)
+    stacked = MultiAgentPolicy(
+        [make_actor(4, 2), make_actor(4, 3)], [AgentView("agents", 0), AgentView("agents", 1)]
+    )
+    with pytest.raises(ValueError, match="own groups"):
+        stacked(TensorDict({("agents", "observation"): torch.randn(3, 2, 4)}, [3]))
+
+
+def test_expand_agents_is_a_view():
+    value = torch.randn(4, 1)
+    out = ExpandAgents(3)(value)
+    assert out.shape == (4, 3, 1) and out.data_ptr() == value.data_ptr() and out.stride(1) == 0
+
+
+def test_one_update_on_a_rollout_of_a_team_env():
+    torch.manual_seed(0)
+    env = MockTeamEnv(num_envs=4, n_agents=3, max_steps=5)
+    policy = make_agent_actors(env, num_cells=[16])
+    update = SequentialHAPPOUpdate(
+        policy,
+        make_critic(env, num_cells=[16]),
+        make_critic(env, value_key="cost_value", num_cells=[16]),
+        seed=0,
+    )
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        batch = env.rollout(12, policy, break_when_any_done=False)
+    assert batch.batch_size == (4, 12)
+    assert batch["next", "truncated"].any()  # the time limit was hit inside the rollout
+    diag = update(batch, budgets=torch.tensor([0.5, 0.3, 0.2]))
+    assert batch["agents", "cost_advantage"].shape == (4, 12, 3, 1)
+    assert sorted(diag["order"].tolist()) == [0, 1, 2]
+    assert torch.isfinite(diag["agents", "loss_objective"]).all()
+    assert diag["skipped_steps"].item() == 0

@@ -1,0 +1,336 @@
+"""HAPPO's per-agent clipped surrogate, with an optional per-agent Lagrangian term."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_collab.objectives._utils import (
+    check_positive,
+    check_unit_interval,
+    expand_mask,
+    masked_mean,
+    masked_minmax,
+    masked_standardize,
+)
+from torchrl_collab.objectives.lagrangian import (
+    COST_SURROGATE_TYPES,
+    LagrangeMultiplier,
+    cost_surrogate,
+    episode_to_step_budget,
+)
+
+__all__ = ["HAPPOLoss"]
+
+
+class HAPPOLoss(ClipPPOLoss):
+    r"""The HAPPO surrogate of one agent, optionally with a per-agent Lagrange multiplier.
+
+    In a sequential HAPPO iteration the agents are updated one after the
+    other in a random order; the agent updated ``k``-th maximises
+
+    .. math::
+
+        \mathbb{E}\big[M \min(r A,\ \mathrm{clip}(r, 1-\epsilon, 1+\epsilon) A)\big]
+        + c_H\, \mathcal{H}[\pi],
+
+    where ``r`` is its ratio to its policy before its own update and ``M`` the
+    *correction factor*, the product over the agents updated before it of
+    their new-to-old ratios (detached, never clipped; ``M = 1`` for the
+    first). As ``M > 0``, this is :class:`~torchrl.objectives.ClipPPOLoss` run
+    on the advantage ``M * A``, which is how it is computed: everything else
+    (ratio, clipping, entropy, masks, reductions, diagnostics) is TorchRL's.
+    The loss reads one agent's entries: see
+    :class:`~torchrl_collab.modules.AgentView` and
+    :class:`~torchrl_collab.objectives.SequentialHAPPOUpdate`, which builds
+    them and the factor.
+
+    With ``lagrangian=True`` (the paper's method) the advantage is the hybrid
+
+    .. math::
+
+        A = \frac{\hat A_R - \lambda_i \hat A_C}{1 + \lambda_i}
+
+    (``hat``: standardised) with ``lambda_i >= 0`` the agent's own multiplier,
+    updated after the agent's epochs by :meth:`update_multiplier` with the
+    agent's cost surrogate against its budget ``c_i`` (see
+    :mod:`torchrl_collab.objectives.lagrangian` for the units). The
+    ``1 / (1 + lambda)`` rescaling (``rescale_advantage``) is a positive
+    factor, so it leaves the maximiser of the Lagrangian for a given lambda
+    unchanged; it keeps the advantage scale, hence the step size and the
+    weight of the entropy bonus relative to the surrogate, bounded as lambda
+    grows, and makes a large lambda a near-pure cost minimisation instead of a
+    step that blows up. With ``lagrangian=False`` it is plain HAPPO (the
+    penalty baseline, where the env folds the cost into the reward).
+
+    Reference: Kuba et al., *Trust Region Policy Optimisation in Multi-Agent
+    Reinforcement Learning*, ICLR 2022; Lei et al., *Dual-Quadruped
+    Collaborative Transportation in Narrow Environments via Safe
+    Reinforcement Learning* (cost-advantage decomposition, per-agent
+    budgets).
+
+    Args:
+        actor_network (ProbabilisticTensorDictSequential): the agent's actor.
+
+    Keyword Args:
+        clip_epsilon (float): PPO clip. Defaults to ``0.2``.
+        entropy_coeff (float): entropy bonus weight. Defaults to ``0.01``.
+        normalize_advantage (bool): standardise the reward (and cost)
+            advantage over the valid entries of each call, before the factor
+            weighting (HARL standardises over the whole batch: the same with
+            one minibatch). Defaults to ``True``.
+        lagrangian (bool): add the per-agent Lagrangian term. Defaults to ``False``.
+        gamma (float): discount, used to convert the budget to per-step
+            units. Defaults to ``0.99``.
+        multiplier_init (float): initial ``lambda_i``. Defaults to ``0.0``.
+        multiplier_lr (float): dual step ``alpha``. Defaults to ``1.0``.
+        multiplier_max (float, optional): cap on ``lambda_i``. Defaults to ``None``.
+        rescale_advantage (bool): divide the hybrid advantage by
+            ``1 + lambda_i``. Defaults to ``True``.
+        cost_surrogate_type (str): ``"marginal"`` (default) or ``"weighted"``,
+            see :func:`~torchrl_collab.objectives.cost_surrogate`.
+        functional (bool): as in ClipPPOLoss. Defaults to ``True``.
+        reduction (str): as in ClipPPOLoss. Defaults to ``"mean"``.
+
+    Reads ``actor_network.in_keys``, ``action``, ``sample_log_prob`` (the
+    log-prob before this agent's update), ``advantage``, ``factor`` (optional,
+    ``[*B, 1]``), ``cost_advantage`` (raw, when ``lagrangian``) and the
+    validity masks of :attr:`loss_mask_key`. Returns ``loss_objective``,
+    ``loss_entropy`` and detached diagnostics: ``clip_fraction``,
+    ``kl_approx``, ``entropy``, ``ESS``, ``max_ratio``, ``mean_ratio``,
+    ``factor_mean`` / ``factor_min`` / ``factor_max`` and, when
+    ``lagrangian``, ``lagrange_multiplier``, ``budget`` (episode units),
+    ``budget_per_step`` and ``cost_surrogate`` (this call's ``L_C``).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_collab.modules import make_actor
+        >>> actor = make_actor(4, 2)
+        >>> loss = HAPPOLoss(actor, lagrangian=True, gamma=0.99)
+        >>> loss.set_budget(5.0)
+        >>> with torch.no_grad():
+        ...     data = actor(TensorDict({"observation": torch.randn(16, 4)}, [16]))
+        >>> data["advantage"] = torch.randn(16, 1)
+        >>> data["cost_advantage"] = torch.randn(16, 1)
+        >>> data["factor"] = torch.ones(16, 1)
+        >>> out = loss(data)
+        >>> (out["loss_objective"] + out["loss_entropy"]).backward()
+        >>> lam = loss.update_multiplier(torch.tensor(0.3))  # L_C above (1 - gamma) * 5
+        >>> round(lam.item(), 4)
+        0.25
+    """
+
+    @dataclass
+    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
+        """ClipPPOLoss's keys plus the cost advantage and the correction factor.
+
+        Attributes:
+            cost_advantage (NestedKey): the raw cost advantage. Defaults to ``"cost_advantage"``.
+            factor (NestedKey): the HAPPO correction factor ``M``. Defaults to ``"factor"``.
+        """
+
+        cost_advantage: NestedKey = "cost_advantage"
+        factor: NestedKey = "factor"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        *,
+        clip_epsilon: float = 0.2,
+        entropy_coeff: float = 0.01,
+        normalize_advantage: bool = True,
+        lagrangian: bool = False,
+        gamma: float = 0.99,
+        multiplier_init: float = 0.0,
+        multiplier_lr: float = 1.0,
+        multiplier_max: float | None = None,
+        rescale_advantage: bool = True,
+        cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
+        functional: bool = True,
+        reduction: str | None = None,
+        samples_mc_entropy: int = 1,
+    ):
+        check_positive("clip_epsilon", clip_epsilon)
+        check_positive("entropy_coeff", entropy_coeff, allow_zero=True)
+        check_unit_interval("gamma", gamma, closed_right=False)
+        if cost_surrogate_type not in COST_SURROGATE_TYPES:
+            raise ValueError(
+                f"cost_surrogate_type must be one of {COST_SURROGATE_TYPES}, "
+                f"got {cost_surrogate_type!r}."
+            )
+        super().__init__(
+            actor_network,
+            None,
+            clip_epsilon=clip_epsilon,
+            entropy_coeff=entropy_coeff,
+            critic_coeff=None,
+            normalize_advantage=normalize_advantage,
+            functional=functional,
+            reduction=reduction,
+            samples_mc_entropy=samples_mc_entropy,
+        )
+        self.lagrangian = lagrangian
+        self.gamma = float(gamma)
+        self.rescale_advantage = rescale_advantage
+        self.cost_surrogate_type = cost_surrogate_type
+        self.multiplier = LagrangeMultiplier(
+            init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max
+        )
+        self.register_buffer("budget", torch.zeros(()))
+        self._last_log_weight = None
+
+    # -- keys -----------------------------------------------------------------
+
+    def _set_in_keys(self):
+        super()._set_in_keys()
+        keys = [self.tensor_keys.advantage, self.tensor_keys.factor]
+        if self.lagrangian:
+            keys.append(self.tensor_keys.cost_advantage)
+        self._in_keys = list(dict.fromkeys([*self._in_keys, *keys]))
+
+    @property
+    def out_keys(self):
+        if self._out_keys is None:
+            keys = [
+                "loss_objective",
+                "clip_fraction",
+                "kl_approx",
+                "ESS",
+                "max_ratio",
+                "mean_ratio",
+                "factor_mean",
+                "factor_min",
+                "factor_max",
+            ]
+            if self.entropy_bonus:
+                keys += ["entropy", "loss_entropy"]
+            if self.lagrangian:
+                keys += ["lagrange_multiplier", "budget", "budget_per_step", "cost_surrogate"]
+            self._out_keys = keys
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values):
+        self._out_keys = values
+
+    # -- Lagrangian -----------------------------------------------------------
+
+    @property
+    def lagrange_multiplier(self) -> torch.Tensor:
+        """The current ``lambda_i`` (a 0-d buffer)."""
+        return self.multiplier.value
+
+    def set_budget(self, budget) -> None:
+        """Set ``c_i``, in discounted-episode-cost units (a share of ``d = u - J_C``)."""
+        budget = torch.as_tensor(budget, dtype=self.budget.dtype)
+        if budget.numel() != 1 or not torch.isfinite(budget):
+            raise ValueError(f"budget must be one finite number, got {budget}.")
+        self.budget.copy_(budget.reshape(()))
+
+    @property
+    def budget_per_step(self) -> torch.Tensor:
+        """``(1 - gamma) * budget``: the bound on the per-step cost surrogate."""
+        return episode_to_step_budget(self.budget, self.gamma)
+
+    def update_multiplier(self, cost_surrogate_value: torch.Tensor) -> torch.Tensor:
+        """``lambda_i <- clamp(lambda_i + alpha (L_C^i - (1 - gamma) c_i), 0, max)``; returns it."""
+        return self.multiplier.update(cost_surrogate_value - self.budget_per_step)
+
+    def cost_surrogate(self, ratio, factor, cost_advantage, mask=None) -> torch.Tensor:
+        """This agent's ``L_C`` (per-step units) in the configured ``cost_surrogate_type``."""
+        return cost_surrogate(
+            ratio, factor, cost_advantage, mask=mask, surrogate_type=self.cost_surrogate_type
+        )
+
+    # -- forward --------------------------------------------------------------
+
+    def _valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        mask = None
+        for key in self._loss_mask_keys():
+            m = tensordict.get(key, None)
+            if m is not None:
+                m = (
+                    m.reshape(*tensordict.batch_size, -1).all(-1)
+                    if m.ndim > tensordict.batch_dims
+                    else m
+                )
+                mask = m if mask is None else mask & m
+        return mask
+
+    def _maybe_normalize_advantage(self, advantage, tensordict, *, update_norm):
+        # forward() standardises before the factor weighting; the parent
+        # must not standardise M * A again.
+        return advantage
+
+    def _log_weight(self, tensordict, adv_shape):
+        out = super()._log_weight(tensordict, adv_shape)
+        self._last_log_weight = out[0].detach()
+        return out
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = tensordict.clone(False)
+        keys = self.tensor_keys
+        advantage = tensordict.get(keys.advantage, None)
+        if advantage is None:
+            raise KeyError(
+                f"HAPPOLoss needs the advantage at {keys.advantage!r}; compute it first "
+                "(e.g. RewardCostGAE) and select this agent's entries."
+            )
+        mask = self._valid_mask(tensordict)
+        if self.normalize_advantage:
+            advantage = masked_standardize(advantage, mask)
+        raw_cost_adv = None
+        if self.lagrangian:
+            raw_cost_adv = tensordict.get(keys.cost_advantage, None)
+            if raw_cost_adv is None:
+                raise KeyError(
+                    "HAPPOLoss(lagrangian=True) needs the cost advantage at "
+                    f"{keys.cost_advantage!r}."
+                )
+            cost_adv = (
+                masked_standardize(raw_cost_adv, mask) if self.normalize_advantage else raw_cost_adv
+            )
+            lam = self.lagrange_multiplier
+            advantage = advantage - lam * cost_adv
+            if self.rescale_advantage:
+                advantage = advantage / (1.0 + lam)
+        factor = tensordict.get(keys.factor, None)
+        if factor is not None:
+            if factor.shape != advantage.shape:
+                raise ValueError(
+                    f"factor at {keys.factor!r} must have the advantage's shape "
+                    f"{list(advantage.shape)}, "
+                    f"got {list(factor.shape)}."
+                )
+            factor = factor.detach()
+            advantage = factor * advantage
+        tensordict.set(keys.advantage, advantage)
+        td_out = super().forward(tensordict)
+
+        with torch.no_grad():
+            f = factor if factor is not None else torch.ones_like(advantage)
+            fmin, fmax = masked_minmax(f, mask)
+            td_out.set("factor_mean", masked_mean(f, mask))
+            td_out.set("factor_min", fmin)
+            td_out.set("factor_max", fmax)
+            if self.lagrangian:
+                ratio = self._last_log_weight.exp()
+                td_out.set("lagrange_multiplier", self.lagrange_multiplier.clone())
+                td_out.set("budget", self.budget.clone())
+                td_out.set("budget_per_step", self.budget_per_step.clone())
+                td_out.set(
+                    "cost_surrogate",
+                    self.cost_surrogate(ratio, factor, raw_cost_adv, expand_mask(mask, ratio)),
+                )
+        self._last_log_weight = None
+        return td_out

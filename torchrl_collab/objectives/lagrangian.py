@@ -1,0 +1,161 @@
+r"""Per-agent Lagrange multipliers and the cost surrogate they constrain.
+
+Units
+-----
+Budgets ``c_i`` come in *discounted-episode-cost* units: the allocator splits
+``d = u - J_C(pi)``, where ``J_C`` is the expected discounted episode cost
+and ``u`` the team limit. The cost surrogate ``L_C`` is a *per-step*
+quantity, an average over sampled steps of ``ratio * A_C``. The
+performance-difference lemma (Kakade & Langford, 2002) links the two:
+
+.. math::
+
+    J_C(\pi') - J_C(\pi) = \frac{1}{1-\gamma}\,
+        \mathbb{E}_{s \sim d^{\pi'},\, a \sim \pi'}\big[A_C^{\pi}(s, a)\big],
+
+with :math:`d^{\pi}(s) = (1-\gamma)\sum_t \gamma^t P(s_t = s \mid \pi)` the
+*normalised* discounted state distribution; hence the :math:`1/(1-\gamma)`.
+The trust-region surrogate replaces :math:`d^{\pi'}` by :math:`d^{\pi}` and
+the action expectation by an importance ratio, so
+
+.. math::
+
+    J_C(\pi') \le u
+    \iff \mathbb{E}_{s \sim d^\pi, a \sim \pi}[r\,A_C] \le (1-\gamma)(u - J_C(\pi))
+    = (1-\gamma)\, d .
+
+With :math:`\sum_i c_i = d`, agent ``i``'s constraint is
+:math:`L_C^i \le (1-\gamma)\,c_i` and its multiplier moves with the residual
+:math:`L_C^i - (1-\gamma)\,c_i` (SafePO writes the joint version as
+:math:`(J_C - u)(1-\gamma) + \mathbb{E}[r A_C]`). :func:`episode_to_step_budget`
+is that conversion.
+
+Cost surrogate
+--------------
+With ``M_{k-1}`` the product of the ratios of the agents updated before
+agent ``i_k`` this iteration and ``r_k`` agent ``i_k``'s ratio, the paper's
+surrogate of the marginal cost advantage
+``A_C^{i_{1:k}} = Q_C^{i_{1:k}} - Q_C^{i_{1:k-1}}`` is, sampled under the
+behaviour policy,
+
+- ``"marginal"`` (default): ``L_C^{i_k} = E[M_{k-1} (r_k - 1) A_C]``. Because
+  ``Q_C^{i_{1:k-1}}`` does not depend on ``a^{i_k}``, ``E[M_{k-1} r_k
+  Q_C^{i_{1:k-1}}] = E[M_{k-1} Q_C^{i_{1:k-1}}]``, which gives the ``- 1``.
+  The per-agent surrogates then telescope to the joint one,
+  ``sum_k L_C^{i_k} = E[(M_n - 1) A_C]``, so budgets summing to ``d`` bound
+  the team cost; the ``- 1`` also removes the critic's bias ``E[A_C]``.
+- ``"weighted"``: ``L_C^{i_k} = E[M_{k-1} r_k A_C]``, HAPPO's surrogate
+  form as SafePO's MAPPO-L uses it (for the first agent ``E[r A_C]``). The
+  sum double-counts the earlier agents' share of the cost change.
+
+Both use the *raw* cost advantage (cost units), whatever normalisation the
+policy-gradient term uses.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import nn
+
+from torchrl_collab.objectives._utils import check_positive, masked_mean
+
+__all__ = [
+    "COST_SURROGATE_TYPES",
+    "LagrangeMultiplier",
+    "cost_surrogate",
+    "episode_to_step_budget",
+]
+
+COST_SURROGATE_TYPES = ("marginal", "weighted")
+
+
+def episode_to_step_budget(budget, gamma: float):
+    """A budget in discounted-episode-cost units, in per-step units: ``(1 - gamma) * budget``.
+
+    Example:
+        >>> episode_to_step_budget(10.0, 0.99)
+        0.10000000000000009
+    """
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma must be in [0, 1), got {gamma!r}.")
+    return (1.0 - gamma) * budget
+
+
+def cost_surrogate(
+    ratio: torch.Tensor,
+    factor: torch.Tensor | None,
+    cost_advantage: torch.Tensor,
+    *,
+    mask: torch.Tensor | None = None,
+    surrogate_type: Literal["marginal", "weighted"] = "marginal",
+) -> torch.Tensor:
+    """The agent's cost surrogate ``L_C`` (per-step units); see the module docstring.
+
+    Args:
+        ratio: ``pi_new / pi_old`` of the agent, ``[*B, 1]``.
+        factor: the correction factor ``M`` of the agents updated before it
+            (``None`` for 1), ``[*B, 1]``.
+        cost_advantage: the raw cost advantage, ``[*B, 1]``.
+
+    Keyword Args:
+        mask: validity mask ``[*B]`` or ``[*B, 1]``.
+        surrogate_type: ``"marginal"`` or ``"weighted"``.
+    """
+    if surrogate_type not in COST_SURROGATE_TYPES:
+        raise ValueError(
+            f"surrogate_type must be one of {COST_SURROGATE_TYPES}, got {surrogate_type!r}."
+        )
+    weight = ratio - 1.0 if surrogate_type == "marginal" else ratio
+    if factor is not None:
+        weight = factor * weight
+    return masked_mean(weight * cost_advantage, mask)
+
+
+class LagrangeMultiplier(nn.Module):
+    """A multiplier ``lambda >= 0`` moved by projected dual ascent.
+
+    ``update(residual)`` applies ``lambda <- clamp(lambda + lr * residual, 0,
+    max_value)``, the paper's update (eq. ``lambda^{i+1} = lambda^i +
+    alpha (L_C - c)``) projected onto the feasible set. The value is a
+    buffer, not an ``nn.Parameter``: it is moved by this rule once per
+    iteration, never by an optimiser (SafePO's Adam-on-lambda is the
+    unstable variant its users report oscillating), and it stays out of
+    ``parameters()`` so no actor optimiser can touch it. A non-finite
+    residual leaves it unchanged (and is reported), so it stays finite.
+
+    Keyword Args:
+        init (float): initial value, ``>= 0``. Defaults to ``0.0``.
+        lr (float): the dual step size ``alpha``, ``>= 0``. Defaults to ``1.0``
+            (the residual is per-step, ``(1 - gamma)`` times an episode-units
+            gap, so ``alpha ~ 1`` moves ``lambda`` by about ``0.1`` per
+            iteration for a gap of 10 discounted cost units at gamma 0.99).
+        max_value (float, optional): optional cap against wind-up while the
+            constraint is infeasible. Defaults to ``None`` (no cap).
+
+    Example:
+        >>> m = LagrangeMultiplier(init=0.5, lr=1.0)
+        >>> m.update(torch.tensor(0.25)).item()
+        0.75
+        >>> m.update(torch.tensor(-2.0)).item()  # projected onto lambda >= 0
+        0.0
+    """
+
+    def __init__(self, *, init: float = 0.0, lr: float = 1.0, max_value: float | None = None):
+        super().__init__()
+        check_positive("multiplier_init", init, allow_zero=True)
+        check_positive("multiplier_lr", lr, allow_zero=True)
+        check_positive("multiplier_max", max_value, allow_none=True)
+        if max_value is not None and init > max_value:
+            raise ValueError(f"multiplier_init ({init}) must be <= multiplier_max ({max_value}).")
+        self.lr = float(lr)
+        self.max_value = None if max_value is None else float(max_value)
+        self.register_buffer("value", torch.tensor(float(init)))
+
+    @torch.no_grad()
+    def update(self, residual: torch.Tensor) -> torch.Tensor:
+        residual = torch.as_tensor(residual, dtype=self.value.dtype, device=self.value.device)
+        if torch.isfinite(residual):
+            self.value.add_(self.lr * residual).clamp_(min=0.0, max=self.max_value)
+        return self.value.clone()

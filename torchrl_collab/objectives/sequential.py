@@ -1,0 +1,627 @@
+"""One iteration of a sequential (HAPPO-family) update, with a pluggable per-agent step."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Literal
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import PopArtValueNorm
+
+from torchrl_collab.modules import MultiAgentPolicy
+from torchrl_collab.objectives._utils import (
+    check_int,
+    check_positive,
+    check_unit_interval,
+    masked_mean,
+)
+from torchrl_collab.objectives.critic import (
+    CRITIC_LOSSES,
+    CriticFit,
+    fit_critics,
+    minibatch_indices,
+)
+from torchrl_collab.objectives.estimators import RewardCostGAE
+from torchrl_collab.objectives.happo import HAPPOLoss
+from torchrl_collab.objectives.lagrangian import (
+    COST_SURROGATE_TYPES,
+    cost_surrogate,
+    episode_to_step_budget,
+)
+
+__all__ = ["SequentialHAPPOUpdate", "SequentialUpdate", "flatten_diagnostics"]
+
+# Entries of the per-agent tensordicts the loop hands to an agent step.
+ADVANTAGE = "advantage"
+COST_ADVANTAGE = "cost_advantage"
+FACTOR = "factor"
+
+
+def flatten_diagnostics(diagnostics: TensorDictBase, *, prefix: str = "") -> dict[str, float]:
+    """Scalars for a logger: ``"agents/kl/0"``, ``"critic/loss_reward_critic"``, ``"order/0"``..."""
+    out = {}
+    for key, value in diagnostics.items(include_nested=True, leaves_only=True):
+        name = prefix + "/".join(key if isinstance(key, tuple) else (key,))
+        value = value.detach().float().reshape(-1).cpu()
+        if value.numel() == 1:
+            out[name] = value.item()
+        else:
+            for i, v in enumerate(value.tolist()):
+                out[f"{name}/{i}"] = v
+    return out
+
+
+class SequentialUpdate(nn.Module):
+    """The sequential update loop of HAPPO-family methods; subclasses define the per-agent step.
+
+    One call runs one iteration on a collected ``[*B, T]`` batch:
+
+    1. reward and cost advantages from the centralised critics, once, before
+       any actor moves (:class:`RewardCostGAE`);
+    2. a seeded random permutation of the agents (returned as ``"order"``);
+    3. for each agent in that order: its log-probabilities over the whole
+       batch *before* its update (not the rollout ones), its step
+       (:meth:`_update_agent`, e.g. PPO epochs or a trust-region step) with
+       the correction factor ``M`` of the agents already updated, then its
+       ratio, its cost surrogate ``L_C`` and :meth:`_after_agent` (e.g. the
+       multiplier update), and ``M <- M * ratio``;
+    4. both critics, on normalised targets (:func:`fit_critics`).
+
+    Only agent ``i``'s own optimiser / step touches agent ``i``; the others
+    are left bit-identical.
+
+    Args:
+        policy (MultiAgentPolicy): the per-agent actors and their views.
+        reward_critic (TensorDictModule): ``V_R(s)``.
+        cost_critic (TensorDictModule, optional): ``V_C(s)``.
+
+    Keyword Args:
+        estimator (RewardCostGAE, optional): defaults to one over the given
+            critics with ``gamma``, ``lmbda`` and, if ``value_norm``, one
+            :class:`~torchrl.modules.PopArtValueNorm` per critic.
+        gamma (float): discount. Defaults to ``0.99``.
+        lmbda (float): GAE lambda. Defaults to ``0.95``.
+        value_norm (bool): normalise each critic's targets. Defaults to ``True``.
+        critic_lr (float): Adam learning rate of the critics. Defaults to ``5e-4``.
+        critic_epochs (int): defaults to ``5``.
+        critic_minibatches (int): defaults to ``1``.
+        max_grad_norm (float, optional): gradient-norm clip. Defaults to ``10.0``.
+        clip_value (float, optional): value-clip radius (normalised units).
+            Defaults to ``0.2``.
+        critic_loss (str): ``"huber"`` (HARL, delta ``huber_delta``) or ``"mse"``.
+        huber_delta (float): defaults to ``10.0``.
+        cost_surrogate_type (str): ``"marginal"`` or ``"weighted"``, see
+            :func:`~torchrl_collab.objectives.cost_surrogate`.
+        mask_key (NestedKey, optional): boolean entry ``[*B, T]`` marking valid
+            steps, if present in a batch. Defaults to ``("collector", "mask")``.
+        seed (int, optional): seed of the agent order and minibatch shuffles.
+            Defaults to a draw from torch's global generator.
+    """
+
+    requires_budgets: bool = False
+
+    def __init__(
+        self,
+        policy: MultiAgentPolicy,
+        reward_critic: TensorDictModule,
+        cost_critic: TensorDictModule | None = None,
+        *,
+        estimator: RewardCostGAE | None = None,
+        gamma: float = 0.99,
+        lmbda: float = 0.95,
+        value_norm: bool = True,
+        critic_lr: float = 5e-4,
+        critic_epochs: int = 5,
+        critic_minibatches: int = 1,
+        max_grad_norm: float | None = 10.0,
+        clip_value: float | None = 0.2,
+        critic_loss: Literal["huber", "mse"] = "huber",
+        huber_delta: float = 10.0,
+        cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
+        mask_key: NestedKey | None = ("collector", "mask"),
+        seed: int | None = None,
+    ):
+        super().__init__()
+        if not isinstance(policy, MultiAgentPolicy):
+            raise TypeError(
+                "policy must be a MultiAgentPolicy (see make_agent_actors), got "
+                f"{type(policy).__name__}."
+            )
+        check_unit_interval("gamma", gamma, closed_right=False)
+        check_unit_interval("lmbda", lmbda, closed_right=True)
+        check_positive("critic_lr", critic_lr)
+        check_int("critic_epochs", critic_epochs)
+        check_int("critic_minibatches", critic_minibatches)
+        check_positive("max_grad_norm", max_grad_norm, allow_none=True)
+        check_positive("clip_value", clip_value, allow_none=True)
+        check_positive("huber_delta", huber_delta)
+        if critic_loss not in CRITIC_LOSSES:
+            raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {critic_loss!r}.")
+        if cost_surrogate_type not in COST_SURROGATE_TYPES:
+            raise ValueError(
+                f"cost_surrogate_type must be one of {COST_SURROGATE_TYPES}, "
+                f"got {cost_surrogate_type!r}."
+            )
+        self.policy = policy
+        self.reward_critic = reward_critic
+        self.cost_critic = cost_critic
+        if estimator is None:
+            estimator = RewardCostGAE(
+                reward_critic,
+                cost_critic,
+                gamma=gamma,
+                lmbda=lmbda,
+                reward_value_norm=PopArtValueNorm(shape=1) if value_norm else None,
+                cost_value_norm=PopArtValueNorm(shape=1)
+                if value_norm and cost_critic is not None
+                else None,
+            )
+        elif (
+            estimator.reward_critic is not reward_critic or estimator.cost_critic is not cost_critic
+        ):
+            raise ValueError(
+                "estimator must be built on the same reward_critic and cost_critic as the update."
+            )
+        self.estimator = estimator
+        self.gamma = estimator.gamma
+        self.critic_epochs = critic_epochs
+        self.critic_minibatches = critic_minibatches
+        self.max_grad_norm = max_grad_norm
+        self.clip_value = clip_value
+        self.critic_loss = critic_loss
+        self.huber_delta = huber_delta
+        self.cost_surrogate_type = cost_surrogate_type
+        self.mask_key = None if mask_key is None else unravel_key(mask_key)
+        critics = [reward_critic] + ([cost_critic] if cost_critic is not None else [])
+        self.critic_optimizers = [
+            torch.optim.Adam(c.parameters(), lr=critic_lr, eps=1e-5) for c in critics
+        ]
+        self.generator = torch.Generator()
+        self.generator.manual_seed(
+            int(torch.randint(0, 2**62, ()).item()) if seed is None else int(seed)
+        )
+
+    # -- hooks for the per-agent step ------------------------------------------
+
+    def _update_agent(self, agent: int, data: TensorDictBase, budget: torch.Tensor | None) -> dict:
+        """Update agent ``agent`` on ``data`` ``[N]``; return its diagnostics (0-d tensors).
+
+        ``data`` holds the actor's inputs, the action, the log-probability
+        before this update (under the actor's log-prob key), ``"advantage"``
+        and ``"cost_advantage"`` (raw team advantages, ``[N, 1]``),
+        ``"factor"`` ``[N, 1]`` and the mask if any.
+        """
+        raise NotImplementedError
+
+    def _after_agent(
+        self, agent: int, cost_surrogate: torch.Tensor | None, budget: torch.Tensor | None
+    ) -> dict:
+        """Called after agent ``agent``'s update with its whole-batch ``L_C`` (per-step units)."""
+        return {}
+
+    # -- helpers ---------------------------------------------------------------
+
+    @property
+    def n_agents(self) -> int:
+        return self.policy.n_agents
+
+    def _actor_keys(self, agent: int):
+        actor = self.policy.actors[agent]
+        return actor.in_keys, actor.dist_sample_keys[0], actor.log_prob_keys[0]
+
+    def log_prob(self, agent: int, data: TensorDictBase) -> torch.Tensor:
+        """Agent ``agent``'s log-probability ``[N]`` of its actions in ``data``."""
+        actor = self.policy.actors[agent]
+        _, action_key, _ = self._actor_keys(agent)
+        return actor.get_dist(data).log_prob(data.get(action_key))
+
+    def _check_budgets(self, budgets):
+        n = self.n_agents
+        if budgets is None:
+            if self.requires_budgets:
+                raise ValueError(
+                    f"{type(self).__name__} needs budgets: a tensor of shape [n_agents] = [{n}] "
+                    "of per-agent "
+                    "cost budgets c_i in discounted-episode-cost units, summing to d = u - J_C."
+                )
+            return None
+        budgets = torch.as_tensor(budgets, dtype=torch.get_default_dtype())
+        if budgets.shape != (n,):
+            raise ValueError(
+                f"budgets must have shape [n_agents] = [{n}] (one budget c_i per agent, summing to "
+                f"d = u - J_C), got shape {list(budgets.shape)}."
+            )
+        if not bool(torch.isfinite(budgets).all()):
+            raise ValueError(f"budgets must be finite, got {budgets.tolist()}.")
+        return budgets
+
+    def _per_agent(self, tensor: torch.Tensor, agent: int, batch_dims: int, key) -> torch.Tensor:
+        if tensor.ndim == batch_dims + 2:
+            if tensor.shape[batch_dims] != self.n_agents:
+                raise ValueError(
+                    f"the batch has {tensor.shape[batch_dims]} agents at {key!r} but the policy "
+                    "has "
+                    f"{self.n_agents} actors."
+                )
+            return tensor.select(batch_dims, agent)
+        return tensor
+
+    def _team(self, tensor: torch.Tensor, batch_dims: int) -> torch.Tensor:
+        # Targets are team quantities broadcast per agent: their agent-mean.
+        return tensor.mean(batch_dims) if tensor.ndim == batch_dims + 2 else tensor
+
+    def _prepare(self, batch: TensorDictBase):
+        """Per-agent flat data ``[N]`` (contiguous, built once) and the flat critic data."""
+        keys = self.estimator.tensor_keys
+        bd = batch.batch_dims
+        n_samples = batch.batch_size.numel()
+        mask = batch.get(self.mask_key, None) if self.mask_key is not None else None
+        if mask is not None:
+            if mask.dtype is not torch.bool:
+                raise TypeError(f"the mask at {self.mask_key!r} must be boolean, got {mask.dtype}.")
+            mask = mask.reshape(n_samples, -1).all(-1)
+        has_cost = self.cost_critic is not None
+        agent_data = []
+        for agent, view in enumerate(self.policy.views):
+            in_keys, action_key, _ = self._actor_keys(agent)
+            data = view.select(batch, *in_keys, action_key).reshape(n_samples).contiguous()
+            data.set(
+                ADVANTAGE,
+                self._per_agent(batch.get(keys.advantage), agent, bd, keys.advantage).reshape(
+                    n_samples, 1
+                ),
+            )
+            if has_cost:
+                data.set(
+                    COST_ADVANTAGE,
+                    self._per_agent(
+                        batch.get(keys.cost_advantage), agent, bd, keys.cost_advantage
+                    ).reshape(n_samples, 1),
+                )
+            if mask is not None:
+                data.set(self.mask_key, mask)
+            agent_data.append(data)
+        critic_keys = list(self.reward_critic.in_keys) + [self.estimator.reward_value_key]
+        if has_cost:
+            critic_keys += list(self.cost_critic.in_keys) + [self.estimator.cost_value_key]
+        critic_data = batch.select(*dict.fromkeys(critic_keys)).reshape(n_samples)
+        targets = [self._team(batch.get(keys.value_target), bd).reshape(n_samples, 1)]
+        if has_cost:
+            targets.append(self._team(batch.get(keys.cost_value_target), bd).reshape(n_samples, 1))
+        return agent_data, critic_data, targets, mask
+
+    # -- the iteration ---------------------------------------------------------
+
+    def forward(
+        self, batch: TensorDictBase, budgets: torch.Tensor | Sequence[float] | None = None
+    ) -> TensorDict:
+        """Run one iteration on ``batch`` ``[*B, T]``; ``budgets`` ``[n_agents]`` are the ``c_i``.
+
+        Returns the diagnostics: ``"order"`` ``[n_agents]`` (agent indices in
+        update order), ``"agents"`` (a ``[n_agents]`` tensordict indexed by
+        agent, not by order), ``"critic"`` and ``"skipped_steps"``.
+        """
+        if not isinstance(batch, TensorDictBase):
+            raise TypeError(f"batch must be a TensorDict [*B, T], got {type(batch).__name__}.")
+        if batch.batch_dims < 1 or batch.batch_size.numel() == 0:
+            raise ValueError(
+                "batch must be a non-empty [*B, T] TensorDict, got batch_size "
+                f"{list(batch.batch_size)}."
+            )
+        budgets = self._check_budgets(budgets)
+        n_samples = batch.batch_size.numel()
+        for name, count in self._minibatch_counts().items():
+            if count > n_samples:
+                raise ValueError(
+                    f"{name} ({count}) must be <= the number of samples in the batch ({n_samples})."
+                )
+        self.estimator(batch)
+        agent_data, critic_data, targets, mask = self._prepare(batch)
+
+        order = torch.randperm(self.n_agents, generator=self.generator)
+        factor = torch.ones(n_samples, 1)
+        rows: list[dict] = [None] * self.n_agents
+        for agent in order.tolist():
+            data = agent_data[agent]
+            _, _, log_prob_key = self._actor_keys(agent)
+            with torch.no_grad():
+                old_log_prob = self.log_prob(agent, data)
+            data.set(log_prob_key, old_log_prob)
+            data.set(FACTOR, factor)
+            budget = None if budgets is None else budgets[agent]
+            row = dict(self._update_agent(agent, data, budget))
+            with torch.no_grad():
+                log_ratio = (self.log_prob(agent, data) - old_log_prob).unsqueeze(-1)
+                ratio = log_ratio.exp()
+                finite = torch.isfinite(ratio)
+                ratio = torch.where(finite, ratio, torch.ones_like(ratio))
+                row["nonfinite_ratios"] = (~finite).sum()
+                # k3 estimator of KL(old || new): non-negative, low variance.
+                row["kl"] = masked_mean(torch.where(finite, ratio - 1 - log_ratio, 0.0), mask)
+                l_c = None
+                if COST_ADVANTAGE in data.keys():
+                    l_c = cost_surrogate(
+                        ratio,
+                        factor,
+                        data.get(COST_ADVANTAGE),
+                        mask=mask,
+                        surrogate_type=self.cost_surrogate_type,
+                    )
+                    row["cost_surrogate"] = l_c
+                if budget is not None:
+                    row["budget"] = budget.clone()
+                    row["budget_per_step"] = episode_to_step_budget(budget, self.gamma)
+                row.update(self._after_agent(agent, l_c, budget))
+                factor = factor * ratio
+            rows[agent] = row
+
+        fits = [
+            CriticFit(
+                "reward",
+                self.reward_critic,
+                self.estimator.reward_value_key,
+                self.estimator.reward_value_norm,
+                self.critic_optimizers[0],
+                targets[0],
+                critic_data.get(self.estimator.reward_value_key),
+            )
+        ]
+        if self.cost_critic is not None:
+            fits.append(
+                CriticFit(
+                    "cost",
+                    self.cost_critic,
+                    self.estimator.cost_value_key,
+                    self.estimator.cost_value_norm,
+                    self.critic_optimizers[1],
+                    targets[1],
+                    critic_data.get(self.estimator.cost_value_key),
+                )
+            )
+        critic_diag = fit_critics(
+            fits,
+            critic_data,
+            mask=mask,
+            num_epochs=self.critic_epochs,
+            num_minibatches=self.critic_minibatches,
+            generator=self.generator,
+            max_grad_norm=self.max_grad_norm,
+            clip_value=self.clip_value,
+            loss_type=self.critic_loss,
+            huber_delta=self.huber_delta,
+        )
+        agents = _stack_rows(rows)
+        skipped = critic_diag["skipped_steps"] + agents.get("skipped_steps", torch.zeros(1)).sum()
+        return TensorDict(
+            {
+                "order": order,
+                "agents": agents,
+                "critic": TensorDict(critic_diag, []),
+                "skipped_steps": skipped,
+                "num_samples": torch.tensor(n_samples),
+            },
+            [],
+        )
+
+    def _minibatch_counts(self) -> dict[str, int]:
+        return {"critic_minibatches": self.critic_minibatches}
+
+    def _minibatches(self, n_samples: int, num_minibatches: int):
+        return minibatch_indices(n_samples, num_minibatches, self.generator)
+
+
+def _stack_rows(rows: list[Mapping]) -> TensorDict:
+    names = list(dict.fromkeys(k for row in rows for k in row))
+    stacked = {}
+    for name in names:
+        values = [
+            torch.as_tensor(row.get(name, float("nan"))).detach().float().reshape(())
+            for row in rows
+        ]
+        stacked[name] = torch.stack(values)
+    return TensorDict(stacked, [len(rows)])
+
+
+class SequentialHAPPOUpdate(SequentialUpdate):
+    """One iteration of sequential HAPPO, optionally with per-agent Lagrangian budgets (the paper).
+
+    Each agent, in a fresh seeded random order, runs ``num_epochs`` x
+    ``num_minibatches`` steps of its own :class:`HAPPOLoss` with its own Adam
+    (``eps=1e-5``) and gradient-norm clip; then (``lagrangian=True``) its
+    multiplier moves with its whole-batch cost surrogate against its budget
+    ``c_i``. A step whose loss or gradient norm is non-finite is skipped and
+    counted (``"skipped_steps"``), as is a minibatch with no valid sample
+    (``"empty_steps"``); parameters never receive NaN. Defaults are HARL's.
+
+    Args:
+        policy (MultiAgentPolicy): the per-agent actors.
+        reward_critic (TensorDictModule): ``V_R(s)``.
+        cost_critic (TensorDictModule, optional): ``V_C(s)``; required with
+            ``lagrangian=True``.
+
+    Keyword Args:
+        lagrangian (bool): per-agent Lagrangian term; ``False`` is plain HAPPO
+            (the penalty baseline, cost folded into the reward by the env).
+            Defaults to ``True``.
+        lr (float): actors' Adam learning rate. Defaults to ``5e-4``.
+        num_epochs (int): defaults to ``5``.
+        num_minibatches (int): defaults to ``1``.
+        clip_epsilon (float): defaults to ``0.2``.
+        entropy_coeff (float): defaults to ``0.01``.
+        multiplier_init, multiplier_lr, multiplier_max, rescale_advantage,
+        normalize_advantage: see :class:`HAPPOLoss`.
+        critic_lr, critic_epochs (default ``num_epochs``), critic_minibatches
+        (default ``num_minibatches``), and the rest: see
+        :class:`SequentialUpdate`.
+
+    ``update(batch, budgets)`` reads the keys of :class:`RewardCostGAE`
+    (``("next", "agents", "reward" | "cost")``, ``("next", "done" |
+    "terminated")``, the critics' ``"state"``), and per agent its view's
+    ``"observation"`` and ``"action"``. It writes the estimator's entries into
+    ``batch`` and returns the diagnostics: ``"order"``; ``"agents"``
+    ``[n_agents]`` with ``loss_objective``, ``loss_entropy``, ``entropy``,
+    ``clip_fraction``, ``kl_approx``, ``ESS``, ``factor_mean/min/max``,
+    ``grad_norm``, ``skipped_steps``, ``empty_steps`` (means over the
+    agent's steps), ``kl`` (after its update), ``cost_surrogate``,
+    ``lagrange_multiplier`` (after its update), ``budget``,
+    ``budget_per_step``; ``"critic"`` with ``loss_reward_critic``,
+    ``loss_cost_critic``, ``explained_variance_reward`` / ``_cost``,
+    ``skipped_steps``; ``"skipped_steps"``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_collab.modules import AgentView, MultiAgentPolicy, make_actor, make_critic
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <...>
+        >>> B, T, n, obs, state = 4, 8, 2, 5, 6
+        >>> policy = MultiAgentPolicy([make_actor(obs, 3, num_cells=[16]) for _ in range(n)],
+        ...                           [AgentView("agents", i) for i in range(n)])
+        >>> update = SequentialHAPPOUpdate(
+        ...     policy, make_critic(state_dim=state, num_cells=[16]),
+        ...     make_critic(state_dim=state, value_key="cost_value", num_cells=[16]), seed=0,
+        ... )
+        >>> batch = TensorDict({
+        ...     ("agents", "observation"): torch.randn(B, T, n, obs),
+        ...     "state": torch.randn(B, T, state),
+        ...     ("next", "state"): torch.randn(B, T, state),
+        ...     ("next", "agents", "reward"): torch.randn(B, T, 1, 1).expand(B, T, n, 1),
+        ...     ("next", "agents", "cost"): torch.rand(B, T, 1, 1).expand(B, T, n, 1),
+        ...     ("next", "done"): torch.zeros(B, T, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(B, T, 1, dtype=torch.bool),
+        ... }, [B, T])
+        >>> with torch.no_grad():
+        ...     batch = policy(batch)
+        >>> d = 2.0  # u - J_C, from the team's recent episodes
+        >>> diag = update(batch, budgets=torch.tensor([0.7, 0.3]) * d)
+        >>> diag["order"].shape, diag["agents", "lagrange_multiplier"].shape
+        (torch.Size([2]), torch.Size([2]))
+    """
+
+    def __init__(
+        self,
+        policy: MultiAgentPolicy,
+        reward_critic: TensorDictModule,
+        cost_critic: TensorDictModule | None = None,
+        *,
+        lagrangian: bool = True,
+        lr: float = 5e-4,
+        num_epochs: int = 5,
+        num_minibatches: int = 1,
+        clip_epsilon: float = 0.2,
+        entropy_coeff: float = 0.01,
+        normalize_advantage: bool = True,
+        multiplier_init: float = 0.0,
+        multiplier_lr: float = 1.0,
+        multiplier_max: float | None = None,
+        rescale_advantage: bool = True,
+        critic_epochs: int | None = None,
+        critic_minibatches: int | None = None,
+        cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
+        **kwargs,
+    ):
+        check_positive("lr", lr)
+        check_int("num_epochs", num_epochs)
+        check_int("num_minibatches", num_minibatches)
+        if lagrangian and cost_critic is None:
+            raise ValueError(
+                "lagrangian=True needs a cost_critic (V_C) to estimate the cost advantage."
+            )
+        super().__init__(
+            policy,
+            reward_critic,
+            cost_critic,
+            critic_epochs=num_epochs if critic_epochs is None else critic_epochs,
+            critic_minibatches=num_minibatches
+            if critic_minibatches is None
+            else critic_minibatches,
+            cost_surrogate_type=cost_surrogate_type,
+            **kwargs,
+        )
+        self.lagrangian = lagrangian
+        self.requires_budgets = lagrangian
+        self.num_epochs = num_epochs
+        self.num_minibatches = num_minibatches
+        losses = []
+        for actor in policy.actors:
+            loss = HAPPOLoss(
+                actor,
+                clip_epsilon=clip_epsilon,
+                entropy_coeff=entropy_coeff,
+                normalize_advantage=normalize_advantage,
+                lagrangian=lagrangian,
+                gamma=self.gamma,
+                multiplier_init=multiplier_init,
+                multiplier_lr=multiplier_lr,
+                multiplier_max=multiplier_max,
+                rescale_advantage=rescale_advantage,
+                cost_surrogate_type=cost_surrogate_type,
+                # the loss uses the actor's own parameters: one optimiser per agent
+                functional=False,
+            )
+            loss.set_keys(advantage=ADVANTAGE, cost_advantage=COST_ADVANTAGE, factor=FACTOR)
+            if self.mask_key is not None:
+                loss.loss_mask_key = self.mask_key
+            losses.append(loss)
+        self.losses = nn.ModuleList(losses)
+        # One Adam per agent: Adam moves a parameter whose gradient is a zero
+        # tensor (momentum), so a shared optimiser would move the agents that
+        # are not being updated unless every gradient were reset to None.
+        self.actor_optimizers = [
+            torch.optim.Adam(a.parameters(), lr=lr, eps=1e-5) for a in policy.actors
+        ]
+
+    def _minibatch_counts(self):
+        return {**super()._minibatch_counts(), "num_minibatches": self.num_minibatches}
+
+    def _update_agent(self, agent, data, budget):
+        loss_module = self.losses[agent]
+        optimizer = self.actor_optimizers[agent]
+        params = [p for p in self.policy.actors[agent].parameters() if p.requires_grad]
+        if self.lagrangian:
+            loss_module.set_budget(budget)
+        mask = data.get(self.mask_key, None) if self.mask_key is not None else None
+        stats, last, skipped, empty = [], None, 0, 0
+        for _ in range(self.num_epochs):
+            for idx in self._minibatches(data.batch_size.numel(), self.num_minibatches):
+                mb = data if idx is None else data[idx]
+                if mask is not None and not bool((mask if idx is None else mask[idx]).any()):
+                    empty += 1
+                    continue
+                out = loss_module(mb)
+                last = out
+                total = out["loss_objective"] + out.get("loss_entropy", 0.0)
+                if not bool(torch.isfinite(total)):
+                    skipped += 1
+                    continue
+                optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(
+                    params, self.max_grad_norm if self.max_grad_norm else float("inf")
+                )
+                if not bool(torch.isfinite(grad_norm)):
+                    skipped += 1
+                    optimizer.zero_grad(set_to_none=True)
+                    continue
+                optimizer.step()
+                out = out.detach()
+                out.set("grad_norm", grad_norm.detach())
+                stats.append(out)
+        row = {}
+        if stats:
+            row = {
+                k: torch.stack([s.get(k) for s in stats]).float().mean() for k in stats[0].keys()
+            }
+        elif last is not None:
+            row = {k: v.detach() for k, v in last.items()}
+        row["skipped_steps"] = torch.tensor(float(skipped))
+        row["empty_steps"] = torch.tensor(float(empty))
+        return row
+
+    def _after_agent(self, agent, cost_surrogate, budget):
+        if not self.lagrangian:
+            return {}
+        return {"lagrange_multiplier": self.losses[agent].update_multiplier(cost_surrogate)}
