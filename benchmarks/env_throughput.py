@@ -43,10 +43,12 @@ def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str) ->
 
     raw = mujoco.batch.Batch(base.mj_model, num_envs, nthread=threads)
     ctrl = raw.bind("ctrl")
+    td = env.reset()
+    raw.state[:] = base.batch.state  # the same valid initial states (not qpos0)
+    raw.forward()
     rng = np.random.default_rng(0)
     low, high = -base.team.robot.command_bounds, base.team.robot.command_bounds
     low, high = np.tile(low, base.n_agents), np.tile(high, base.n_agents)
-    td = env.reset()
     spec = env.full_action_spec["agents", "action"]
 
     def raw_round() -> float:

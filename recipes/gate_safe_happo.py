@@ -1,6 +1,42 @@
-"""Train the paper's method on the gate (placeholder until the recipe lands)."""
-import sys
+"""The proposed method on the gate: sequential HAPPO + per-agent Lagrangian budgets + EI allocation.
 
-print("gate_safe_happo: sequential HAPPO + per-agent Lagrangian + EI budget allocation "
-      "on the gate scene. Not implemented yet.")
-sys.exit(1)
+Lei et al., "Dual-Quadruped Collaborative Transportation in Narrow Environments via
+Safe Reinforcement Learning". Each iteration (see ``Trainer.iteration``):
+
+1. collect ``--num-envs`` x ``--rollout-steps`` frames;
+2. ``J_R``, ``J_C``: the team's mean episode reward and cost;
+3. the EI allocator observes ``F = w1 J_R - w2 J_C`` for the previous split and
+   proposes the next one; budgets ``c_i = share_i * (u - J_C)``;
+4. agents in a random order, each with the factor of those before it, maximise
+   ``A_R - lambda_i A_C`` (clipped); ``lambda_i <- max(0, lambda_i + alpha (L_C^i - c_i))``;
+   then both critics.
+
+    python recipes/gate_safe_happo.py                     # the defaults solve the gate
+    python recipes/gate_safe_happo.py --scene corridor --total-frames 3000000
+    python recipes/gate_safe_happo.py --resume runs/safe_happo_gate_s0
+"""
+
+from torchrl_collab.allocation import EIAllocator
+from torchrl_collab.training import (
+    TrainConfig,
+    Trainer,
+    build_env,
+    build_policy_and_update,
+    parse_config,
+)
+
+
+def main(argv=None):
+    config = parse_config(argv, description=__doc__, defaults=TrainConfig(method="safe_happo"))
+    env = build_env(config)  # TransportEnv + r_f, r_d, c_m, c_c + episode metrics
+    policy, update = build_policy_and_update(config, env)  # SequentialHAPPOUpdate(lagrangian)
+    allocator = EIAllocator(
+        env.base_env.n_agents, window=config.allocator_window, min_share=config.min_share,
+        acquisition=config.acquisition, reward_weight=config.reward_weight,
+        cost_weight=config.cost_weight, seed=config.seed)
+    result = Trainer(config, env, policy, update, allocator=allocator).train()
+    print(result.markdown("safe HAPPO + EI allocation (ours)"))
+
+
+if __name__ == "__main__":
+    main()

@@ -30,7 +30,7 @@ import itertools
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
@@ -82,7 +82,7 @@ class _TeamTerm(Transform):
         next_tensordict.set(self.term_key, value)
         team = next_tensordict.get(self.team_key)
         # [*B, 1] -> [*B, 1, 1]: the same team value for every agent
-        next_tensordict.set(self.team_key, team + value.unsqueeze(-2).to(team.dtype))
+        next_tensordict.set(self.team_key, team + value.unsqueeze(-2))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
@@ -131,7 +131,7 @@ class MoveForwardReward(_TeamTerm):
         destination = next_tensordict.get(self.destination_key)
         before = (tensordict.get(self.position_key) - destination).norm(dim=-1, keepdim=True)
         after = (next_tensordict.get(self.position_key) - destination).norm(dim=-1, keepdim=True)
-        return self.weight * (after < before).to(torch.float32)
+        return (after < before) * self.weight  # bool * float -> float32
 
 
 class DestinationReward(_TeamTerm):
@@ -176,11 +176,11 @@ class DestinationReward(_TeamTerm):
     def term(self, tensordict, next_tensordict):
         distance = (next_tensordict.get(self.position_key)
                     - next_tensordict.get(self.destination_key)).norm(dim=-1, keepdim=True)
-        inside = (distance < self.radius).to(torch.float32)
+        inside = distance < self.radius
         if self.hold_steps is None:
-            return self.weight * inside
-        elapsed_before = next_tensordict.get(self.step_count_key).to(torch.float32) - 1
-        return self.weight * inside * (self.hold_steps - elapsed_before).clamp_min(1)
+            return inside * self.weight
+        elapsed_before = next_tensordict.get(self.step_count_key) - 1
+        return inside * (self.weight * (self.hold_steps - elapsed_before).clamp_min(1))
 
 
 class OpposingCommandCost(_TeamTerm):
@@ -223,8 +223,8 @@ class OpposingCommandCost(_TeamTerm):
         along_first = (command[..., first, :] * link).sum(-1)
         along_second = (command[..., second, :] * link).sum(-1)
         # the link's length scales both projections alike: the sign is what counts
-        opposing = (along_first * along_second < 0).to(torch.float32)
-        return self.weight * opposing.sum(-1, keepdim=True)
+        opposing = (along_first * along_second < 0).sum(-1, keepdim=True)
+        return opposing * self.weight
 
 
 class CollisionCost(_TeamTerm):
@@ -256,7 +256,7 @@ class CollisionCost(_TeamTerm):
         for key in self.collision_keys:
             points = next_tensordict.get(key)
             count = count + (points > 0).flatten(batch_dims).sum(-1, keepdim=True)
-        return self.weight * count.to(torch.float32)
+        return count * self.weight
 
 
 class CostPenalty(Transform):
@@ -358,46 +358,44 @@ class EpisodeMetrics(Transform):
 
     def _step(self, tensordict, next_tensordict):
         position = next_tensordict.get(self.position_key)
-        if ("episode", "length") in tensordict.keys(True):
-            before = {k: tensordict.get(("episode", k)) for k in
-                      (*self.FLOAT_KEYS, *self.BOOL_KEYS, "length", "start_position")}
-        else:  # a step from a tensordict that did not come from reset()
+        before = tensordict.get("episode", None)
+        if before is None:  # a step from a tensordict that did not come from reset()
             before = self._fresh(tensordict.get(self.position_key))
         batch_dims = position.ndim - 1
-        team = next_tensordict.get(self.reward_key)
-        reward = team.mean(-2)
+        reward = next_tensordict.get(self.reward_key).mean(-2)
         cost = next_tensordict.get(self.cost_key).mean(-2)
-        touched = torch.zeros_like(before["collided"])
+        touched = before["collided"]
         for key in self.collision_keys:
-            touched |= (next_tensordict.get(key) > 0).flatten(batch_dims).any(-1, keepdim=True)
-        step = (position - tensordict.get(self.position_key)).norm(dim=-1, keepdim=True)
-        path_length = before["path_length"] + step
+            touched = touched | (next_tensordict.get(key) > 0).flatten(batch_dims).any(
+                -1, keepdim=True)
+        path_length = before["path_length"] + (position - tensordict.get(self.position_key)).norm(
+            dim=-1, keepdim=True)
         start = before["start_position"]
         goal = next_tensordict.get(self.destination_key) - start
-        direction = goal / goal.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        along = ((position - start) * direction).sum(-1, keepdim=True)
-        straightness = torch.where(path_length > 1e-9, along / path_length.clamp_min(1e-9),
-                                   torch.zeros_like(along))
+        along = ((position - start) * goal).sum(-1, keepdim=True) / goal.norm(
+            dim=-1, keepdim=True).clamp_min(1e-9)
+        straightness = torch.where(path_length > 1e-9, along / path_length.clamp_min(1e-9), 0.0)
         length = before["length"] + 1
         arrived = next_tensordict.get("terminated")
         done = next_tensordict.get("done")
-        elapsed = length.to(torch.float32) * self.control_dt
-        horizon = torch.full_like(elapsed, self.max_steps * self.control_dt)
-        failure = next_tensordict.get("physics_failure", torch.zeros_like(arrived))
+        elapsed = length * self.control_dt
+        failure = next_tensordict.get("physics_failure", None)
         values = {
             "reward": before["reward"] + reward,
             "cost": before["cost"] + cost,
-            "collided": before["collided"] | touched,
+            "collided": touched,
             "arrived": arrived.clone(),
             "straightness": straightness,
-            "duration_s": torch.where(done & ~arrived, horizon, elapsed),
+            # the paper counts a trial that does not arrive as the full horizon
+            "duration_s": torch.where(done & ~arrived, self.max_steps * self.control_dt,
+                                      elapsed).to(torch.float32),
             "path_length": path_length,
             "length": length,
-            "physics_failure": before["physics_failure"] | failure,
+            "physics_failure": before["physics_failure"] if failure is None
+            else before["physics_failure"] | failure,
             "start_position": start.clone(),
         }
-        for key, value in values.items():
-            next_tensordict.set(("episode", key), value)
+        next_tensordict.set("episode", TensorDict(values, batch_size=next_tensordict.batch_size))
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

@@ -355,7 +355,7 @@ class TransportEnv(EnvBase):
             bad = (~finite).nonzero().squeeze(-1).tolist()
             raise ValueError(f"non-finite ('agents', 'action') in envs {bad}")
         command = action.to("cpu", torch.float32).clamp(-self._command_high, self._command_high)
-        yaw = self._qpos[:, self._robot_yaw_q]
+        yaw = self._qpos[:, self._robot_yaw_q].to(torch.float32)
         self.controller.apply(command)
         self._last_position.copy_(self._qpos[:, self._robot_xy_q].view(-1, self.n_agents, 2))
 
@@ -376,7 +376,7 @@ class TransportEnv(EnvBase):
         self._collision.copy_(self._robot_contacts(contacts))
         self._payload_collision.copy_(self._payload_contacts(contacts))
         self._step_count += 1
-        c, s = yaw.cos().to(torch.float32), yaw.sin().to(torch.float32)
+        c, s = yaw.cos(), yaw.sin()
         linear_command = torch.stack([c * command[..., 0] - s * command[..., 1],
                                       s * command[..., 0] + c * command[..., 1]], -1)
         return self._observe(linear_command=linear_command, failed=torch.from_numpy(failed)[:, None])

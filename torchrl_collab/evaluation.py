@@ -1,0 +1,151 @@
+"""Evaluation in the paper's terms (Table II): collision %, arrival %, straightness, time.
+
+Every trial is one episode of its own env, all ``trials`` run side by side in one
+batched env from random initial positions, with the policy's deterministic
+action (its mean). Definitions, following Section V-C of the paper:
+
+- ``collision_rate``: % of trials in which any collision point (robot or
+  payload) touched an obstacle.
+- ``arrival_rate``: % of trials that reached the destination within the
+  horizon *without* colliding (the paper's success rate: its collision and
+  arrival columns add up to at most 100).
+- ``straightness``: payload displacement along the start-to-destination
+  direction / payload path length, averaged over the successful trials
+  (``nan`` when none succeeded, printed as ``-`` as in the paper).
+- ``time_s``: seconds to reach the destination, the full horizon (35 s) for a
+  trial that does not reach it, averaged over all trials.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_collab.envs import make_env
+
+
+@dataclass
+class EvaluationResult:
+    """Table II figures of one evaluation, plus what each trial did.
+
+    ``payload_paths`` is ``[trials, steps + 1, 2]`` (positions after the end of a
+    trial repeat its last one), ``robot_paths`` ``[trials, steps + 1, n, 2]``,
+    ``obstacle_layout`` the movable obstacles of each trial (``None`` if the
+    scene has none).
+    """
+
+    scene: str
+    trials: int
+    collision_rate: float
+    arrival_rate: float
+    straightness: float
+    time_s: float
+    reached_rate: float
+    collided: torch.Tensor = field(repr=False)
+    arrived: torch.Tensor = field(repr=False)
+    trial_straightness: torch.Tensor = field(repr=False)
+    trial_time_s: torch.Tensor = field(repr=False)
+    payload_paths: torch.Tensor = field(repr=False)
+    robot_paths: torch.Tensor = field(repr=False)
+    obstacle_layout: torch.Tensor | None = field(default=None, repr=False)
+
+    def row(self) -> dict:
+        """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
+        ``trials``, ``scene`` (and ``reached_rate``: arrivals, collided or not)."""
+        keys = ("collision_rate", "arrival_rate", "straightness", "time_s", "reached_rate",
+                "trials", "scene")
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                for k, v in asdict(self).items() if k in keys}
+
+    def markdown(self, method: str = "") -> str:
+        """One Table II row: ``| method | collision % | arrival % | straightness | time s |``."""
+        straight = "-" if math.isnan(self.straightness) else f"{self.straightness:.2f}"
+        return (f"| {method} | {self.collision_rate:.1f} | {self.arrival_rate:.1f} | "
+                f"{straight} | {self.time_s:.1f} |")
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.row(), indent=2) + "\n")
+
+
+def evaluate(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    *,
+    scene: str = "gate",
+    trials: int = 30,
+    seed: int = 0,
+    env_kwargs: dict | None = None,
+) -> EvaluationResult:
+    """Run ``trials`` episodes of ``policy`` (deterministic) and compute the Table II row.
+
+    Args:
+        policy: reads an env tensordict and writes ``("agents", "action")``
+            (a TorchRL actor: exploration is set to deterministic).
+
+    Keyword Args:
+        scene: scene name (or a ``TransportScene``).
+        trials: number of trials (>= 1).
+        seed: seed of the initial positions (and layouts); use seeds that
+            training never used.
+        env_kwargs: extra arguments of :func:`~torchrl_collab.envs.make_env`
+            (for instance ``team``), which must match what the policy was
+            trained on.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_collab.evaluation import evaluate
+        >>> def still(td):  # a policy that never moves
+        ...     return td.set(("agents", "action"), torch.zeros(*td.batch_size, 2, 3))
+        >>> result = evaluate(still, trials=4, seed=0)
+        >>> result.arrival_rate, result.collision_rate, result.time_s
+        (0.0, 0.0, 35.0)
+    """
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ValueError(f"trials must be an integer >= 1, got {trials!r}")
+    env = make_env(scene, num_envs=trials, seed=seed, **(env_kwargs or {}))
+    base = env.base_env
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        start_payload = td["payload", "position"].clone()
+        start_robots = td["agents", "position"].clone()
+        layout = base.obstacle_layout
+        rollout = env.rollout(base.max_steps, policy, tensordict=td, auto_reset=False,
+                              break_when_any_done=False)
+    nxt = rollout["next"]
+    done = nxt["done"].squeeze(-1)  # [trials, steps]
+    # the first episode of each trial ends at its first done (every trial ends by truncation)
+    first = done.float().argmax(-1)
+    ids = torch.arange(trials)
+    episode = nxt["episode"][ids, first]
+    collided = episode["collided"].squeeze(-1)
+    reached = episode["arrived"].squeeze(-1)
+    success = reached & ~collided
+    straightness = episode["straightness"].squeeze(-1)
+    time_s = episode["duration_s"].squeeze(-1)
+    steps = torch.arange(done.shape[1])
+    after_end = steps[None, :] > first[:, None]
+
+    def paths(start, moved):
+        moved = moved.clone()
+        last = moved[ids, first]
+        moved[after_end] = last.repeat_interleave((after_end).sum(-1), dim=0)
+        return torch.cat([start[:, None], moved], 1)
+
+    return EvaluationResult(
+        scene=base.scene.name, trials=trials,
+        collision_rate=100.0 * collided.float().mean().item(),
+        arrival_rate=100.0 * success.float().mean().item(),
+        straightness=straightness[success].mean().item() if success.any() else float("nan"),
+        time_s=time_s.mean().item(),
+        reached_rate=100.0 * reached.float().mean().item(),
+        collided=collided, arrived=success, trial_straightness=straightness, trial_time_s=time_s,
+        payload_paths=paths(start_payload, nxt["payload", "position"]),
+        robot_paths=paths(start_robots, nxt["agents", "position"]),
+        obstacle_layout=layout,
+    )

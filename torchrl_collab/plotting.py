@@ -1,0 +1,188 @@
+"""Figures of a run (matplotlib, PNG): training curves, trajectories, what the allocator did.
+
+- :func:`plot_training_curves`: mean episode reward and cost during training,
+  one curve per method (the paper's Fig. 2).
+- :func:`plot_trajectories`: top-down payload paths of evaluation trials over
+  the scene's obstacles (the paper's Fig. 3(b)).
+- :func:`plot_allocation`: budget shares and Lagrange multipliers per agent
+  over training.
+
+matplotlib is an optional dependency (``pip install -e ".[plot]"``); it is
+imported when a figure is drawn, with the non-interactive Agg backend.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+
+from torchrl_collab.envs.scenes import Obstacle, TransportScene, make_scene
+
+
+def _pyplot():
+    try:
+        import matplotlib
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ImportError('plotting needs matplotlib: pip install -e ".[plot]"') from err
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_training_curves(curves: Mapping[str, Mapping[str, Sequence[float]]],
+                         path: str | Path, *, title: str = "") -> Path:
+    """Mean episode reward (left) and cost (right) against frames, one line per method.
+
+    Args:
+        curves: ``{method: {"frames": [...], "reward": [...], "cost": [...]}}``.
+        path: the PNG to write.
+
+    Examples:
+        >>> import tempfile, os
+        >>> out = os.path.join(tempfile.mkdtemp(), "curves.png")
+        >>> plot_training_curves({"ours": {"frames": [0, 1], "reward": [0, 2], "cost": [3, 1]}},
+        ...                      out).name
+        'curves.png'
+    """
+    plt = _pyplot()
+    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for method, curve in curves.items():
+        frames = list(curve["frames"])
+        ax_r.plot(frames, list(curve["reward"]), label=method)
+        ax_c.plot(frames, list(curve["cost"]), label=method)
+    ax_r.set(xlabel="frames", ylabel="mean episode reward", title="reward")
+    ax_c.set(xlabel="frames", ylabel="mean episode cost", title="cost")
+    for ax in (ax_r, ax_c):
+        ax.grid(alpha=0.3)
+    ax_c.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _draw_obstacle(ax, obstacle: Obstacle, centre=None, **style) -> None:
+    from matplotlib import patches, transforms
+
+    cx, cy = centre if centre is not None else obstacle.centre
+    if obstacle.kind == "cylinder":
+        ax.add_patch(patches.Circle((cx, cy), obstacle.size[0], **style))
+        return
+    hx, hy = obstacle.size
+    rect = patches.Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, **style)
+    rect.set_transform(transforms.Affine2D().rotate_around(cx, cy, obstacle.yaw) + ax.transData)
+    ax.add_patch(rect)
+
+
+def draw_scene(ax, scene: str | TransportScene, *, layout: torch.Tensor | None = None,
+               arrival_radius: float = 0.5) -> None:
+    """Draw a scene's obstacles, start region and destination on ``ax`` (top-down, metres).
+
+    ``layout`` (``[k, 2]``) places the movable obstacles (the forest's trees) of one env.
+    """
+    from matplotlib import patches
+
+    scene = make_scene(scene)
+    style = dict(facecolor="#8c6d4f", edgecolor="none")
+    for obstacle in scene.obstacles:
+        _draw_obstacle(ax, obstacle, **style)
+    for k, obstacle in enumerate(scene.movable):
+        centre = None if layout is None else tuple(layout[k].tolist())
+        _draw_obstacle(ax, obstacle, centre, **style)
+    (sx, sy), (hx, hy) = scene.start.centre, scene.start.half_extent
+    ax.add_patch(patches.Rectangle((sx - hx, sy - hy), 2 * hx, 2 * hy, fill=False,
+                                   linestyle="--", edgecolor="tab:blue", label="start region"))
+    ax.add_patch(patches.Circle(scene.destination, arrival_radius, fill=False,
+                                edgecolor="tab:green", linewidth=1.5, label="destination"))
+    x0, x1, y0, y1 = scene.bounds
+    ax.set_xlim(x0 - 0.3, x1 + 0.3)
+    ax.set_ylim(y0 - 0.3, y1 + 0.3)
+    ax.set_aspect("equal")
+
+
+def plot_trajectories(result, path: str | Path, *, scene: str | TransportScene | None = None,
+                      max_trials: int = 6, arrival_radius: float = 0.5, title: str = "") -> Path:
+    """Payload paths (red: success, black: collided or late) of the first ``max_trials``
+    trials of an :class:`~torchrl_collab.evaluation.EvaluationResult`, and the robots'
+    start and end positions, over the scene.
+
+    Forest trials each have their own layout, so each trial gets its own panel there.
+    """
+    plt = _pyplot()
+    scene = make_scene(scene if scene is not None else result.scene)
+    k = min(max_trials, result.trials)
+    per_trial = result.obstacle_layout is not None
+    panels = k if per_trial else 1
+    cols = min(panels, 3)
+    rows = math.ceil(panels / cols)
+    x0, x1, y0, y1 = scene.bounds
+    width = 4.5 * cols
+    fig, axes = plt.subplots(rows, cols, figsize=(width, width / cols * (y1 - y0) / (x1 - x0)
+                                                  * rows + 0.8), squeeze=False)
+    for p, ax in enumerate(axes.flat):
+        if p >= panels:
+            ax.axis("off")
+            continue
+        layout = result.obstacle_layout[p] if per_trial else None
+        draw_scene(ax, scene, layout=layout, arrival_radius=arrival_radius)
+        for t in ([p] if per_trial else range(k)):
+            ok = bool(result.arrived[t])
+            payload = result.payload_paths[t]
+            ax.plot(payload[:, 0], payload[:, 1], color="tab:red" if ok else "black",
+                    linewidth=1.5, alpha=0.9)
+            robots = result.robot_paths[t]
+            for end, marker in ((0, "o"), (-1, "s")):
+                ax.plot(robots[end, :, 0], robots[end, :, 1], color="tab:blue", linewidth=0.8,
+                        marker=marker, markersize=3)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(title or f"{scene.name}: payload paths (red: success, black: failure)",
+                 fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_allocation(history: Mapping[str, Sequence], path: str | Path, *, title: str = "") -> Path:
+    """Budget shares and Lagrange multipliers of each agent over training.
+
+    Args:
+        history: ``{"frames": [...], "shares": [[s_0, s_1, ...], ...],
+            "lambdas": [[l_0, l_1, ...], ...]}`` (``lambdas`` optional).
+        path: the PNG to write.
+    """
+    plt = _pyplot()
+    frames = list(history["frames"])
+    shares = torch.as_tensor(history["shares"], dtype=torch.float64)
+    lambdas = history.get("lambdas")
+    n_axes = 2 if lambdas is not None and len(lambdas) else 1
+    fig, axes = plt.subplots(1, n_axes, figsize=(5 * n_axes, 3.6), squeeze=False)
+    for i in range(shares.shape[-1]):
+        axes[0, 0].plot(frames, shares[:, i], label=f"agent {i}")
+    axes[0, 0].set(xlabel="frames", ylabel="share of the budget d", title="budget shares",
+                   ylim=(-0.02, 1.02))
+    if n_axes == 2:
+        lam = torch.as_tensor(lambdas, dtype=torch.float64)
+        for i in range(lam.shape[-1]):
+            axes[0, 1].plot(frames, lam[:, i], label=f"agent {i}")
+        axes[0, 1].set(xlabel="frames", ylabel="lambda", title="Lagrange multipliers")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path

@@ -1,0 +1,26 @@
+"""Training plumbing shared by the recipes: config and flags, builders, the Trainer."""
+
+from torchrl_collab.training.builders import (
+    ALLOCATORS,
+    PENALTY_METHODS,
+    build_allocator,
+    build_env,
+    build_policy_and_update,
+)
+from torchrl_collab.training.config import METHODS, TrainConfig, build_parser, parse_config
+from torchrl_collab.training.trainer import CHECKPOINT, Trainer, TrainingDiverged
+
+__all__ = [
+    "ALLOCATORS",
+    "CHECKPOINT",
+    "METHODS",
+    "PENALTY_METHODS",
+    "TrainConfig",
+    "Trainer",
+    "TrainingDiverged",
+    "build_allocator",
+    "build_env",
+    "build_parser",
+    "build_policy_and_update",
+    "parse_config",
+]

@@ -1,0 +1,77 @@
+"""Builders that turn a :class:`TrainConfig` into the library objects a recipe composes.
+
+One function per object (env, policy + update, allocator), so the five recipes
+and ``evaluate.py`` build the same objects the same way, and a checkpoint can
+be turned back into a policy from its saved config alone.
+"""
+
+from __future__ import annotations
+
+from torchrl.envs import TransformedEnv
+
+from torchrl_collab.allocation import BudgetAllocator, EIAllocator, UniformAllocator
+from torchrl_collab.envs import make_env
+from torchrl_collab.modules import make_agent_actors, make_critic
+from torchrl_collab.objectives import (
+    MACPOUpdate,
+    MAPPOUpdate,
+    SequentialHAPPOUpdate,
+    make_mappo_modules,
+)
+from torchrl_collab.training.config import TrainConfig
+
+#: Methods whose reward carries the cost as a penalty (the paper's reward-only baselines).
+PENALTY_METHODS = ("happo", "mappo")
+#: Methods that take per-agent budgets, and the allocator each uses.
+ALLOCATORS = {"safe_happo": "ei", "uca": "uniform", "macpo": "ei"}
+
+
+def build_env(config: TrainConfig, *, num_envs: int | None = None,
+              seed: int | None = None) -> TransformedEnv:
+    """The training env: :func:`make_env` on ``config.scene``, with the cost penalty if the
+    method is reward-only."""
+    penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
+    return make_env(config.scene, num_envs=num_envs or config.num_envs,
+                    seed=config.seed if seed is None else seed, cost_penalty=penalty,
+                    num_threads=config.num_threads or None)
+
+
+def build_policy_and_update(config: TrainConfig, env):
+    """The method's policy (what acts in the env) and its update (what trains it)."""
+    common = dict(num_epochs=config.epochs, num_minibatches=config.minibatches,
+                  clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coeff,
+                  gamma=config.gamma, lmbda=config.gae_lambda,
+                  max_grad_norm=config.max_grad_norm, seed=config.seed)
+    if config.method == "mappo":
+        actor, critic = make_mappo_modules(env, num_cells=config.hidden)
+        return actor, MAPPOUpdate(actor, critic, lr=config.actor_lr, **common)
+    policy = make_agent_actors(env, num_cells=config.hidden)
+    reward_critic = make_critic(env, num_cells=config.hidden)
+    constrained = config.method in ALLOCATORS
+    cost_critic = make_critic(env, value_key="cost_value", num_cells=config.hidden) \
+        if constrained else None
+    if config.method == "macpo":
+        update = MACPOUpdate(policy, reward_critic, cost_critic, target_kl=config.target_kl,
+                             gamma=config.gamma, lmbda=config.gae_lambda,
+                             critic_lr=config.critic_lr, critic_epochs=config.epochs,
+                             critic_minibatches=config.minibatches,
+                             max_grad_norm=config.max_grad_norm, seed=config.seed)
+        return policy, update
+    update = SequentialHAPPOUpdate(
+        policy, reward_critic, cost_critic, lagrangian=constrained, lr=config.actor_lr,
+        critic_lr=config.critic_lr, multiplier_init=config.lagrangian_init,
+        multiplier_lr=config.lagrangian_lr, multiplier_max=config.lagrangian_max, **common)
+    return policy, update
+
+
+def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | None:
+    """The budget allocator of the method (``None`` for the reward-only baselines)."""
+    kind = ALLOCATORS.get(config.method)
+    if kind is None:
+        return None
+    if kind == "uniform":
+        return UniformAllocator(n_agents, reward_weight=config.reward_weight,
+                                cost_weight=config.cost_weight)
+    return EIAllocator(n_agents, window=config.allocator_window, min_share=config.min_share,
+                       acquisition=config.acquisition, reward_weight=config.reward_weight,
+                       cost_weight=config.cost_weight, seed=config.seed)

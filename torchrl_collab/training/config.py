@@ -1,0 +1,185 @@
+"""``TrainConfig``: every hyperparameter of a recipe, overridable from the command line.
+
+Each field becomes a ``--kebab-case`` flag (``total_frames`` -> ``--total-frames``);
+a recipe passes its own defaults, and the resolved config is saved as
+``config.json`` in the run directory, from which ``--resume`` restores it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+METHODS = ("safe_happo", "uca", "happo", "mappo", "macpo")
+LOGGERS = ("csv", "tensorboard", "wandb", "none")
+SCENE_NAMES = ("gate", "gate_narrow", "corridor", "forest")
+ACQUISITIONS = ("ei", "log_ei", "log_nei")
+
+
+@dataclass
+class TrainConfig:
+    """Hyperparameters of a training run (defaults: the proposed method on the gate).
+
+    Units: ``cost_limit`` (the paper's ``u``) is in the units of the cost
+    estimate ``J_C`` the recipes use: the mean *undiscounted* episode cost of
+    the last iteration's finished episodes, so with the paper's weights a
+    limit of 5 allows one collision point touching for one step per episode.
+    """
+
+    method: str = field(default="safe_happo", metadata={"cli": False})
+    scene: str = field(default="gate", metadata={"help": f"one of {SCENE_NAMES}"})
+    total_frames: int = field(default=6_000_000, metadata={"help": "env steps in all"})
+    num_envs: int = field(default=300, metadata={"help": "parallel envs (300 in the paper)"})
+    rollout_steps: int = field(default=100, metadata={"help": "steps per env per iteration"})
+    seed: int = 0
+    run_dir: str = field(default="", metadata={"help": "default: runs/<method>_<scene>_s<seed>"})
+    resume: str = field(default="", metadata={"help": "continue the run in this directory"})
+    device: str = field(default="cpu", metadata={"help": "device of the networks"})
+    num_threads: int = field(default=0, metadata={"help": "MuJoCo threads (0: all CPUs)"})
+    logger: str = field(default="csv", metadata={"help": f"one of {LOGGERS}"})
+    eval_trials: int = field(default=100, metadata={"help": "trials of the final evaluation"})
+    eval_seed: int = field(default=-1, metadata={"help": "default: 10_000 + seed (unseen)"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+    # the constraint and its allocation
+    cost_limit: float = field(default=5.0, metadata={"help": "u: limit of the episode cost J_C"})
+    allocator_window: int = field(default=10, metadata={"help": "W: GP sliding window"})
+    acquisition: str = field(default="log_ei", metadata={"help": f"one of {ACQUISITIONS}"})
+    min_share: float = field(default=0.1, metadata={"help": "smallest budget share of an agent"})
+    reward_weight: float = field(default=1.0, metadata={"help": "w1 of F = w1 J_R - w2 J_C"})
+    cost_weight: float = field(default=1.0, metadata={"help": "w2 of F = w1 J_R - w2 J_C"})
+    lagrangian_lr: float = field(default=0.05, metadata={"help": "alpha of the lambda update"})
+    lagrangian_init: float = 0.0
+    lagrangian_max: float = field(default=100.0, metadata={"help": "cap of each lambda"})
+    cost_penalty: float = field(default=0.2, metadata={
+        "help": "coefficient of the cost folded into the reward (happo, mappo)"})
+
+    # optimisation (HARL's defaults where they exist)
+    actor_lr: float = 5e-4
+    critic_lr: float = 5e-4
+    epochs: int = 5
+    minibatches: int = 2
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    max_grad_norm: float = 10.0
+    hidden: tuple[int, ...] = (128, 128)
+    init_log_std: float = -0.5
+    target_kl: float = field(default=0.01, metadata={"help": "MACPO's KL bound"})
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first bad field and its allowed values."""
+        choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"--{_flag(name)} must be one of {list(allowed)}, "
+                                 f"got {getattr(self, name)!r}")
+        positive_int = ("total_frames", "num_envs", "rollout_steps", "eval_trials",
+                        "allocator_window", "epochs", "minibatches")
+        for name in positive_int:
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{_flag(name)} must be >= 1, got {getattr(self, name)}")
+        positive = ("actor_lr", "critic_lr", "clip_epsilon", "max_grad_norm", "target_kl")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"--{_flag(name)} must be > 0, got {getattr(self, name)}")
+        non_negative = ("entropy_coeff", "reward_weight", "cost_weight", "lagrangian_lr",
+                        "lagrangian_init", "cost_penalty", "num_threads")
+        for name in non_negative:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"--{_flag(name)} must be >= 0, got {getattr(self, name)}")
+        if not self.lagrangian_max > self.lagrangian_init:
+            raise ValueError(f"--lagrangian-max must be > --lagrangian-init "
+                             f"({self.lagrangian_init}), got {self.lagrangian_max}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
+        if not 0 <= self.min_share < 0.5:
+            raise ValueError(f"--min-share must be in [0, 0.5), got {self.min_share}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"--hidden must be one or more sizes >= 1, got {self.hidden}")
+
+    @property
+    def frames_per_batch(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def evaluation_seed(self) -> int:
+        return self.eval_seed if self.eval_seed >= 0 else 10_000 + self.seed
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        data = json.loads(Path(path).read_text())
+        data["hidden"] = tuple(data.get("hidden", ()))
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+def _flag(name: str) -> str:
+    return name.replace("_", "-")
+
+
+def build_parser(description: str, defaults: TrainConfig) -> argparse.ArgumentParser:
+    """A parser with one flag per :class:`TrainConfig` field, defaulting to ``defaults``."""
+    parser = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        if not f.metadata.get("cli", True):
+            continue  # fixed by the recipe
+        kind, default = hints[f.name], getattr(defaults, f.name)
+        help_text = f.metadata.get("help", " ")
+        if kind is bool:
+            parser.add_argument(f"--{_flag(f.name)}", action=argparse.BooleanOptionalAction,
+                                default=default, help=help_text)
+        elif typing.get_origin(kind) is tuple:
+            parser.add_argument(f"--{_flag(f.name)}", type=int, nargs="+", default=default,
+                                help=help_text)
+        else:
+            parser.add_argument(f"--{_flag(f.name)}", type=kind, default=default, help=help_text)
+    return parser
+
+
+def parse_config(argv: list[str] | None, *, description: str,
+                 defaults: TrainConfig) -> TrainConfig:
+    """Parse ``argv`` into a validated :class:`TrainConfig` (errors exit with a clear message).
+
+    With ``--resume RUN_DIR`` the saved ``config.json`` of that run is loaded
+    instead, so the continued run uses exactly the same hyperparameters.
+
+    Examples:
+        >>> cfg = parse_config(["--num-envs", "8", "--hidden", "64", "64"],
+        ...                    description="demo", defaults=TrainConfig())
+        >>> cfg.num_envs, cfg.hidden
+        (8, (64, 64))
+    """
+    parser = build_parser(description, defaults)
+    args = parser.parse_args(argv)
+    values = {**vars(args), "method": defaults.method}
+    values["hidden"] = tuple(values["hidden"])
+    if values["resume"]:
+        saved = Path(values["resume"]) / "config.json"
+        if not saved.is_file():
+            parser.error(f"--resume: no config.json in {values['resume']!r}")
+        config = TrainConfig.load(saved)
+        config.resume, config.run_dir = values["resume"], values["resume"]
+        config.progress = values["progress"]
+        return config
+    try:
+        return TrainConfig(**values)
+    except ValueError as err:
+        parser.error(str(err))
