@@ -8,7 +8,7 @@ from torchrl_collab.training.builders import (
     build_policy_and_update,
 )
 from torchrl_collab.training.config import METHODS, TrainConfig, build_parser, parse_config
-from torchrl_collab.training.trainer import CHECKPOINT, Trainer, TrainingDiverged
+from torchrl_collab.training.trainer import CHECKPOINT, Trainer, TrainingDiverged, train_method
 
 __all__ = [
     "ALLOCATORS",
@@ -23,4 +23,5 @@ __all__ = [
     "build_parser",
     "build_policy_and_update",
     "parse_config",
+    "train_method",
 ]

@@ -161,6 +161,10 @@ class Trainer:
         done = batch.get(("next", "done")).squeeze(-1)
         count = int(done.sum())
         out = {"episodes": float(count)}
+        for group in ("reward_terms", "cost_terms"):  # per-step means of each term
+            terms = batch.get(("next", group), None)
+            if terms is not None:
+                out.update({f"{group}/{k}": v.float().mean().item() for k, v in terms.items()})
         if count == 0:
             return out
         episode = batch.get(("next", "episode"))[done]
@@ -326,6 +330,20 @@ class Trainer:
             plotting.plot_allocation(history, self.run_dir / "allocation.png")
         if result is not None:
             plotting.plot_trajectories(result, self.run_dir / "trajectories.png")
+
+
+def train_method(config: TrainConfig) -> EvaluationResult | None:
+    """Build the env, policy, update and allocator of ``config.method`` and train them."""
+    from torchrl_collab.training.builders import (
+        build_allocator,
+        build_env,
+        build_policy_and_update,
+    )
+
+    env = build_env(config)
+    policy, update = build_policy_and_update(config, env)
+    allocator = build_allocator(config, env.base_env.n_agents)
+    return Trainer(config, env, policy, update, allocator=allocator).train()
 
 
 def _progress(config: TrainConfig, initial: int):
