@@ -8,8 +8,13 @@
   agent order, correction factor, per-agent budgets, both critics).
 - :class:`MACPOUpdate`: the same loop with a CPO trust-region step per agent.
 - :class:`MAPPOUpdate`: TorchRL's ``MAPPOLoss`` behind the same call signature.
+
+Several constraints (each with its own critic, budget and multiplier per agent):
+``extra_cost_critics`` / ``extra_costs`` on the estimator, the loss and the
+update; naming and budget tables in :mod:`torchrl_collab.objectives.constraints`.
 """
 
+from torchrl_collab.objectives.constraints import PRIMARY_COST, budget_table, constraint_key
 from torchrl_collab.objectives.critic import clipped_value_loss
 from torchrl_collab.objectives.estimators import RewardCostGAE
 from torchrl_collab.objectives.happo import HAPPOLoss
@@ -33,11 +38,14 @@ __all__ = [
     "LagrangeMultiplier",
     "MACPOUpdate",
     "MAPPOUpdate",
+    "PRIMARY_COST",
     "RewardCostGAE",
     "SequentialHAPPOUpdate",
     "SequentialUpdate",
+    "budget_table",
     "clipped_value_loss",
     "conjugate_gradient",
+    "constraint_key",
     "cost_surrogate",
     "cpo_direction",
     "episode_to_step_budget",

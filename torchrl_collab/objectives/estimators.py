@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch import nn
 from torchrl.modules.value_norm import ValueNorm
 from torchrl.objectives.value import GAE
 
 from torchrl_collab.objectives._utils import check_unit_interval
+from torchrl_collab.objectives.constraints import (
+    PRIMARY_COST,
+    check_extra_cost_names,
+    constraint_key,
+)
 
 __all__ = ["RewardCostGAE"]
 
@@ -40,6 +47,11 @@ class RewardCostGAE(TensorDictModuleBase):
     are written broadcast to every agent (views, no copies), so agent ``i``
     reads ``("agents", "advantage")[..., i, :]``.
 
+    Several constraints: ``extra_cost_critics={"spacing": V_spacing}`` adds
+    one constraint per entry beside the paper's cost, each with its own
+    critic, normaliser, advantage and value target, under the paper's cost
+    keys suffixed with ``"_<name>"`` (:mod:`torchrl_collab.objectives.constraints`).
+
     Reference: Schulman et al., *High-Dimensional Continuous Control Using
     Generalized Advantage Estimation*, ICLR 2016; Kuba et al., *Trust Region
     Policy Optimisation in Multi-Agent Reinforcement Learning*, ICLR 2022.
@@ -57,6 +69,17 @@ class RewardCostGAE(TensorDictModuleBase):
             be the same object as ``reward_value_norm``.
         time_dim (int, optional): the time dimension of the batch. Defaults
             to the last batch dimension.
+        extra_cost_critics (Mapping[str, TensorDictModule], optional): one
+            more constraint per entry, ``{name: V_{C_name}}`` (needs
+            ``cost_critic``). Constraint ``name`` reads ``("next", cost +
+            "_<name>")`` and writes ``cost_advantage + "_<name>"`` and
+            ``cost_value_target + "_<name>"`` (e.g. ``("agents",
+            "cost_spacing")`` -> ``("agents", "cost_advantage_spacing")``),
+            with the same GAE; see :mod:`torchrl_collab.objectives.constraints`.
+            Each critic needs its own value key.
+        extra_cost_value_norms (Mapping[str, ValueNorm], optional): the extra
+            critics' normalisers, by name (a name left out: no normaliser);
+            each a different object.
 
     Reads ``critic.in_keys`` at the root and under ``"next"``; ``("next",
     reward)``, ``("next", cost)``, ``("next", done)``, ``("next",
@@ -126,6 +149,8 @@ class RewardCostGAE(TensorDictModuleBase):
         reward_value_norm: ValueNorm | None = None,
         cost_value_norm: ValueNorm | None = None,
         time_dim: int | None = None,
+        extra_cost_critics: Mapping[str, TensorDictModule] | None = None,
+        extra_cost_value_norms: Mapping[str, ValueNorm] | None = None,
     ):
         super().__init__()
         check_unit_interval("gamma", gamma, closed_right=False)
@@ -149,12 +174,67 @@ class RewardCostGAE(TensorDictModuleBase):
                 "cost "
                 "critic its own value key, e.g. make_critic(env, value_key='cost_value')."
             )
+        self._set_extra_costs(extra_cost_critics or {}, extra_cost_value_norms or {})
         self.gamma = float(gamma)
         self.lmbda = float(lmbda)
         # One TorchRL GAE on generic keys, fed the reward then the cost.
         self.time_dim = time_dim
         self._gae = GAE(gamma=gamma, lmbda=lmbda, value_network=None, time_dim=time_dim)
         self._tensor_keys = self._AcceptedKeys()
+
+    def _set_extra_costs(self, critics: Mapping, value_norms: Mapping) -> None:
+        names = check_extra_cost_names(list(critics), argument="extra_cost_critics")
+        if names and self.cost_critic is None:
+            raise ValueError(
+                "extra_cost_critics are constraints beside the paper's cost: give the cost_critic "
+                "(V_C) too."
+            )
+        unknown = set(value_norms) - set(names)
+        if unknown:
+            raise ValueError(
+                f"extra_cost_value_norms has no critic for {sorted(unknown)}; critics: "
+                f"{list(names)}."
+            )
+        norms = [self.reward_value_norm, self.cost_value_norm, *value_norms.values()]
+        norms = [n for n in norms if n is not None]
+        if len({id(n) for n in norms}) != len(norms):
+            raise ValueError(
+                "every critic needs its own ValueNorm object: reward and cost returns (and the "
+                "returns of different costs) have different scales."
+            )
+        self.extra_cost_critics = nn.ModuleDict(dict(critics))
+        self.extra_cost_value_norms = nn.ModuleDict(dict(value_norms))
+        self.extra_cost_value_keys = {
+            name: self._value_key(critic, f"extra_cost_critics[{name!r}]")
+            for name, critic in critics.items()
+        }
+        keys = [self.reward_value_key, self.cost_value_key, *self.extra_cost_value_keys.values()]
+        keys = [k for k in keys if k is not None]
+        if len(set(keys)) != len(keys):
+            raise ValueError(
+                f"every critic must write its own value key, got {keys}; e.g. "
+                "make_critic(env, value_key='cost_value_spacing')."
+            )
+
+    @property
+    def cost_names(self) -> tuple[str, ...]:
+        """The constraints estimated: ``("cost", *extra_cost_critics)``, or ``()`` without a
+        cost critic."""
+        if self.cost_critic is None:
+            return ()
+        return (PRIMARY_COST, *self.extra_cost_critics.keys())
+
+    def _cost_parts(self):
+        """``(name, critic, value norm, value key)`` of every constraint, the paper's first."""
+        if self.cost_critic is None:
+            return []
+        parts = [(PRIMARY_COST, self.cost_critic, self.cost_value_norm, self.cost_value_key)]
+        for name, critic in self.extra_cost_critics.items():
+            norm = (
+                self.extra_cost_value_norms[name] if name in self.extra_cost_value_norms else None
+            )
+            parts.append((name, critic, norm, self.extra_cost_value_keys[name]))
+        return parts
 
     @staticmethod
     def _value_key(critic, name):
@@ -186,12 +266,11 @@ class RewardCostGAE(TensorDictModuleBase):
     @property
     def in_keys(self):
         keys = self.tensor_keys
-        critics = [c for c in (self.reward_critic, self.cost_critic) if c is not None]
+        critics = [self.reward_critic] + [part[1] for part in self._cost_parts()]
         in_keys = [k for c in critics for k in c.in_keys]
         in_keys += [unravel_key(("next", k)) for k in in_keys]
-        signals = [keys.reward, keys.done, keys.terminated] + (
-            [keys.cost] if self.cost_critic is not None else []
-        )
+        signals = [keys.reward, keys.done, keys.terminated]
+        signals += [constraint_key(keys.cost, name) for name in self.cost_names]
         in_keys += [unravel_key(("next", k)) for k in signals]
         return list(dict.fromkeys(in_keys))
 
@@ -199,8 +278,12 @@ class RewardCostGAE(TensorDictModuleBase):
     def out_keys(self):
         keys = self.tensor_keys
         out = [self.reward_value_key, keys.advantage, keys.value_target]
-        if self.cost_critic is not None:
-            out += [self.cost_value_key, keys.cost_advantage, keys.cost_value_target]
+        for name, _, _, value_key in self._cost_parts():
+            out += [
+                value_key,
+                constraint_key(keys.cost_advantage, name),
+                constraint_key(keys.cost_value_target, name),
+            ]
         return out
 
     @staticmethod
@@ -322,19 +405,18 @@ class RewardCostGAE(TensorDictModuleBase):
         )
         write(keys.advantage, adv)
         write(keys.value_target, target)
-        if self.cost_critic is not None:
-            cost, n_cost = self._team(next_td.get(keys.cost), "cost", keys.cost, bd, reduce="mean")
+        for name, critic, value_norm, value_key in self._cost_parts():
+            cost_key = constraint_key(keys.cost, name)
+            cost, n_cost = self._team(next_td.get(cost_key), name, cost_key, bd, reduce="mean")
             if n_cost != n_agents:
                 raise ValueError(
-                    f"('next', {keys.reward!r}) and ('next', {keys.cost!r}) disagree on the agent "
+                    f"('next', {keys.reward!r}) and ('next', {cost_key!r}) disagree on the agent "
                     f"dimension: {n_agents} vs {n_cost}."
                 )
-            value, next_value = self._values(
-                tensordict, self.cost_critic, self.cost_value_norm, self.cost_value_key
-            )
+            value, next_value = self._values(tensordict, critic, value_norm, value_key)
             adv, target = self._gae_call(
                 value, next_value, cost, done, terminated, tensordict.batch_size
             )
-            write(keys.cost_advantage, adv)
-            write(keys.cost_value_target, target)
+            write(constraint_key(keys.cost_advantage, name), adv)
+            write(constraint_key(keys.cost_value_target, name), target)
         return tensordict

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
+from torch import nn
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_collab.objectives._utils import (
@@ -17,6 +19,11 @@ from torchrl_collab.objectives._utils import (
     masked_mean,
     masked_minmax,
     masked_standardize,
+)
+from torchrl_collab.objectives.constraints import (
+    PRIMARY_COST,
+    check_extra_cost_names,
+    constraint_key,
 )
 from torchrl_collab.objectives.lagrangian import (
     COST_SURROGATE_TYPES,
@@ -68,6 +75,15 @@ class HAPPOLoss(ClipPPOLoss):
     step that blows up. With ``lagrangian=False`` it is plain HAPPO (the
     penalty baseline, where the env folds the cost into the reward).
 
+    Several constraints (``extra_costs=("spacing",)``, needs ``lagrangian``):
+    each extra constraint ``k`` has its own multiplier ``lambda_{i,k}`` and
+    budget ``c_{i,k}``, and reads its own raw cost advantage at
+    ``cost_advantage + "_<name>"``; the hybrid advantage becomes
+    ``(A_R - sum_k lambda_k A_k) / (1 + sum_k lambda_k)`` (standardised
+    advantages), :meth:`set_budget` takes one budget per constraint and
+    :meth:`update_multipliers` moves every multiplier with its own residual.
+    See :mod:`torchrl_collab.objectives.constraints`.
+
     Reference: Kuba et al., *Trust Region Policy Optimisation in Multi-Agent
     Reinforcement Learning*, ICLR 2022; Lei et al., *Dual-Quadruped
     Collaborative Transportation in Narrow Environments via Safe
@@ -94,6 +110,9 @@ class HAPPOLoss(ClipPPOLoss):
             ``1 + lambda_i``. Defaults to ``True``.
         cost_surrogate_type (str): ``"marginal"`` (default) or ``"weighted"``,
             see :func:`~torchrl_collab.objectives.cost_surrogate`.
+        extra_costs (sequence of str): names of constraints beside the
+            paper's cost, each with its own multiplier (same ``multiplier_*``
+            options) and budget. Defaults to ``()``.
         functional (bool): as in ClipPPOLoss. Defaults to ``True``.
         reduction (str): as in ClipPPOLoss. Defaults to ``"mean"``.
 
@@ -105,7 +124,8 @@ class HAPPOLoss(ClipPPOLoss):
     ``kl_approx``, ``entropy``, ``ESS``, ``max_ratio``, ``mean_ratio``,
     ``factor_mean`` / ``factor_min`` / ``factor_max`` and, when
     ``lagrangian``, ``lagrange_multiplier``, ``budget`` (episode units),
-    ``budget_per_step`` and ``cost_surrogate`` (this call's ``L_C``).
+    ``budget_per_step`` and ``cost_surrogate`` (this call's ``L_C``), and the
+    same four suffixed ``"_<name>"`` for each of ``extra_costs``.
 
     Example:
         >>> import torch
@@ -124,6 +144,17 @@ class HAPPOLoss(ClipPPOLoss):
         >>> lam = loss.update_multiplier(torch.tensor(0.3))  # L_C above (1 - gamma) * 5
         >>> round(lam.item(), 4)
         0.25
+
+        A second constraint, with its own budget and multiplier:
+
+        >>> loss = HAPPOLoss(actor, lagrangian=True, gamma=0.99, extra_costs=["spacing"])
+        >>> loss.set_budget({"cost": 5.0, "spacing": 1.0})
+        >>> data["cost_advantage_spacing"] = torch.randn(16, 1)
+        >>> out = loss(data)
+        >>> out["lagrange_multiplier_spacing"].item(), out["budget_spacing"].item()
+        (0.0, 1.0)
+        >>> loss.update_multipliers(torch.tensor([0.0, 0.3]))  # only "spacing" is over budget
+        tensor([0.0000, 0.2900])
     """
 
     @dataclass
@@ -155,6 +186,7 @@ class HAPPOLoss(ClipPPOLoss):
         multiplier_max: float | None = None,
         rescale_advantage: bool = True,
         cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
+        extra_costs: Sequence[str] = (),
         functional: bool = True,
         reduction: str | None = None,
         samples_mc_entropy: int = 1,
@@ -186,15 +218,29 @@ class HAPPOLoss(ClipPPOLoss):
             init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max
         )
         self.register_buffer("budget", torch.zeros(()))
+        self.extra_costs = check_extra_cost_names(extra_costs, argument="extra_costs")
+        if self.extra_costs and not lagrangian:
+            raise ValueError("extra_costs are Lagrangian constraints: they need lagrangian=True.")
+        self.extra_multipliers = nn.ModuleDict(
+            {
+                name: LagrangeMultiplier(
+                    init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max
+                )
+                for name in self.extra_costs
+            }
+        )
+        if self.extra_costs:  # only then: single-constraint state dicts keep their keys
+            self.register_buffer("extra_budgets", torch.zeros(len(self.extra_costs)))
         self._last_log_weight = None
+        # ClipPPOLoss listed its in_keys before the Lagrangian options existed
+        self._set_in_keys()
 
     # -- keys -----------------------------------------------------------------
 
     def _set_in_keys(self):
         super()._set_in_keys()
         keys = [self.tensor_keys.advantage, self.tensor_keys.factor]
-        if self.lagrangian:
-            keys.append(self.tensor_keys.cost_advantage)
+        keys += [self._cost_advantage_key(name) for name in self.constraint_names]
         self._in_keys = list(dict.fromkeys([*self._in_keys, *keys]))
 
     @property
@@ -213,8 +259,11 @@ class HAPPOLoss(ClipPPOLoss):
             ]
             if self.entropy_bonus:
                 keys += ["entropy", "loss_entropy"]
-            if self.lagrangian:
-                keys += ["lagrange_multiplier", "budget", "budget_per_step", "cost_surrogate"]
+            for name in self.constraint_names:
+                keys += [
+                    constraint_key(k, name)
+                    for k in ("lagrange_multiplier", "budget", "budget_per_step", "cost_surrogate")
+                ]
             self._out_keys = keys
         return self._out_keys
 
@@ -225,16 +274,63 @@ class HAPPOLoss(ClipPPOLoss):
     # -- Lagrangian -----------------------------------------------------------
 
     @property
+    def constraint_names(self) -> tuple[str, ...]:
+        """``("cost", *extra_costs)`` with ``lagrangian``, else ``()``."""
+        return (PRIMARY_COST, *self.extra_costs) if self.lagrangian else ()
+
+    def _cost_advantage_key(self, name: str) -> NestedKey:
+        return constraint_key(self.tensor_keys.cost_advantage, name)
+
+    @property
     def lagrange_multiplier(self) -> torch.Tensor:
-        """The current ``lambda_i`` (a 0-d buffer)."""
+        """The current ``lambda_i`` of the paper's constraint (a 0-d buffer)."""
         return self.multiplier.value
 
+    @property
+    def lagrange_multipliers(self) -> torch.Tensor:
+        """Every constraint's ``lambda_{i,k}``, ``[n_constraints]`` (order of constraint_names)."""
+        extra = [m.value for m in self.extra_multipliers.values()]
+        return torch.stack([self.multiplier.value, *extra])
+
+    @property
+    def budgets(self) -> torch.Tensor:
+        """Every constraint's ``c_{i,k}``, ``[n_constraints]`` (order of constraint_names)."""
+        if not self.extra_costs:
+            return self.budget.reshape(1)
+        return torch.cat([self.budget.reshape(1), self.extra_budgets])
+
+    def _per_constraint(self, values, what: str) -> torch.Tensor:
+        """``values`` (a ``[n_constraints]`` sequence or ``{name: value}``) as a tensor."""
+        names = (PRIMARY_COST, *self.extra_costs)
+        if isinstance(values, Mapping):
+            if set(values) != set(names):
+                raise ValueError(
+                    f"{what} must have one entry per constraint {list(names)}, got "
+                    f"{sorted(values)}."
+                )
+            values = torch.stack([torch.as_tensor(values[n]).reshape(()) for n in names])
+        values = torch.as_tensor(values, dtype=self.budget.dtype)
+        if values.numel() != len(names):
+            expected = (
+                "one finite number"
+                if len(names) == 1
+                else f"{len(names)} finite numbers, one per constraint {list(names)}"
+            )
+            raise ValueError(f"{what} must be {expected}, got {values}.")
+        return values.reshape(-1)
+
     def set_budget(self, budget) -> None:
-        """Set ``c_i``, in discounted-episode-cost units (a share of ``d = u - J_C``)."""
-        budget = torch.as_tensor(budget, dtype=self.budget.dtype)
-        if budget.numel() != 1 or not torch.isfinite(budget):
-            raise ValueError(f"budget must be one finite number, got {budget}.")
-        self.budget.copy_(budget.reshape(()))
+        """Set ``c_i``, in discounted-episode-cost units (a share of ``d = u - J_C``).
+
+        With ``extra_costs``: one budget per constraint, a ``[n_constraints]``
+        tensor (order of :attr:`constraint_names`) or ``{name: budget}``.
+        """
+        budget = self._per_constraint(budget, "budget")
+        if not bool(torch.isfinite(budget).all()):
+            raise ValueError(f"budget must be finite, got {budget.tolist()}.")
+        self.budget.copy_(budget[0])
+        if self.extra_costs:
+            self.extra_budgets.copy_(budget[1:])
 
     @property
     def budget_per_step(self) -> torch.Tensor:
@@ -244,6 +340,21 @@ class HAPPOLoss(ClipPPOLoss):
     def update_multiplier(self, cost_surrogate_value: torch.Tensor) -> torch.Tensor:
         """``lambda_i <- clamp(lambda_i + alpha (L_C^i - (1 - gamma) c_i), 0, max)``; returns it."""
         return self.multiplier.update(cost_surrogate_value - self.budget_per_step)
+
+    def update_multipliers(self, cost_surrogates) -> torch.Tensor:
+        """Move every constraint's multiplier with its own residual; returns them all.
+
+        ``lambda_{i,k} <- clamp(lambda_{i,k} + alpha (L_{C_k}^i - (1 - gamma) c_{i,k}), 0,
+        max)``, with ``cost_surrogates`` the per-step ``L_{C_k}^i``, a
+        ``[n_constraints]`` tensor (order of :attr:`constraint_names`) or
+        ``{name: L}``. Returns ``[n_constraints]``.
+        """
+        if not self.lagrangian:
+            raise RuntimeError("update_multipliers needs HAPPOLoss(lagrangian=True).")
+        surrogates = self._per_constraint(cost_surrogates, "cost_surrogates")
+        residuals = surrogates - episode_to_step_budget(self.budgets, self.gamma)
+        multipliers = [self.multiplier, *self.extra_multipliers.values()]
+        return torch.stack([m.update(r) for m, r in zip(multipliers, residuals, strict=True)])
 
     def cost_surrogate(self, ratio, factor, cost_advantage, mask=None) -> torch.Tensor:
         """This agent's ``L_C`` (per-step units) in the configured ``cost_surrogate_type``."""
@@ -289,21 +400,25 @@ class HAPPOLoss(ClipPPOLoss):
         mask = self._valid_mask(tensordict)
         if self.normalize_advantage:
             advantage = masked_standardize(advantage, mask)
-        raw_cost_adv = None
+        raw_cost_advs = []
         if self.lagrangian:
-            raw_cost_adv = tensordict.get(keys.cost_advantage, None)
-            if raw_cost_adv is None:
-                raise KeyError(
-                    "HAPPOLoss(lagrangian=True) needs the cost advantage at "
-                    f"{keys.cost_advantage!r}."
+            lambdas = self.lagrange_multipliers
+            for name, lam in zip(self.constraint_names, lambdas, strict=True):
+                key = self._cost_advantage_key(name)
+                raw_cost_adv = tensordict.get(key, None)
+                if raw_cost_adv is None:
+                    raise KeyError(
+                        f"HAPPOLoss(lagrangian=True) needs the cost advantage at {key!r}."
+                    )
+                raw_cost_advs.append(raw_cost_adv)
+                cost_adv = (
+                    masked_standardize(raw_cost_adv, mask)
+                    if self.normalize_advantage
+                    else raw_cost_adv
                 )
-            cost_adv = (
-                masked_standardize(raw_cost_adv, mask) if self.normalize_advantage else raw_cost_adv
-            )
-            lam = self.lagrange_multiplier
-            advantage = advantage - lam * cost_adv
+                advantage = advantage - lam * cost_adv
             if self.rescale_advantage:
-                advantage = advantage / (1.0 + lam)
+                advantage = advantage / (1.0 + lambdas.sum())
         factor = tensordict.get(keys.factor, None)
         if factor is not None:
             if factor.shape != advantage.shape:
@@ -325,12 +440,17 @@ class HAPPOLoss(ClipPPOLoss):
             td_out.set("factor_max", fmax)
             if self.lagrangian:
                 ratio = self._last_log_weight.exp()
-                td_out.set("lagrange_multiplier", self.lagrange_multiplier.clone())
-                td_out.set("budget", self.budget.clone())
-                td_out.set("budget_per_step", self.budget_per_step.clone())
-                td_out.set(
-                    "cost_surrogate",
-                    self.cost_surrogate(ratio, factor, raw_cost_adv, expand_mask(mask, ratio)),
-                )
+                budgets = self.budgets
+                per_step = episode_to_step_budget(budgets, self.gamma)
+                for k, name in enumerate(self.constraint_names):
+                    td_out.set(constraint_key("lagrange_multiplier", name), lambdas[k].clone())
+                    td_out.set(constraint_key("budget", name), budgets[k].clone())
+                    td_out.set(constraint_key("budget_per_step", name), per_step[k].clone())
+                    td_out.set(
+                        constraint_key("cost_surrogate", name),
+                        self.cost_surrogate(
+                            ratio, factor, raw_cost_advs[k], expand_mask(mask, ratio)
+                        ),
+                    )
         self._last_log_weight = None
         return td_out

@@ -183,6 +183,11 @@ class MACPOUpdate(SequentialUpdate):
             raise ValueError(
                 "MACPOUpdate needs a cost_critic (V_C) to estimate the cost advantage."
             )
+        if kwargs.get("extra_cost_critics"):
+            raise ValueError(
+                "MACPOUpdate has one constraint (the CPO step solves for a single cost); use "
+                "SequentialHAPPOUpdate(extra_cost_critics=...) for several."
+            )
         check_positive("target_kl", target_kl)
         check_int("cg_iters", cg_iters)
         check_positive("cg_damping", cg_damping, allow_zero=True)

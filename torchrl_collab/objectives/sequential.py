@@ -18,6 +18,11 @@ from torchrl_collab.objectives._utils import (
     check_unit_interval,
     masked_mean,
 )
+from torchrl_collab.objectives.constraints import (
+    budget_table,
+    constraint_key,
+    per_constraint,
+)
 from torchrl_collab.objectives.critic import (
     CRITIC_LOSSES,
     CriticFit,
@@ -70,6 +75,17 @@ class SequentialUpdate(nn.Module):
        multiplier update), and ``M <- M * ratio``;
     4. both critics, on normalised targets (:func:`fit_critics`).
 
+    Several constraints: ``extra_cost_critics={"spacing": V_spacing}`` adds
+    constraints beside the paper's cost (see
+    :mod:`torchrl_collab.objectives.constraints`). Each gets its own critic
+    (own Adam, own value normaliser), advantage and cost surrogate; the
+    budgets become a ``[n_agents, n_constraints]`` table (or
+    ``{name: [n_agents]}``), and the hooks receive agent ``i``'s row:
+    ``budget`` and ``cost_surrogate`` are then ``[n_constraints]`` tensors
+    ordered as :attr:`cost_names` (0-d with one constraint, as before). The
+    per-agent data holds each extra raw advantage at
+    ``"cost_advantage_<name>"``.
+
     Only agent ``i``'s own optimiser / step touches agent ``i``; the others
     are left bit-identical.
 
@@ -99,6 +115,11 @@ class SequentialUpdate(nn.Module):
             steps, if present in a batch. Defaults to ``("collector", "mask")``.
         seed (int, optional): seed of the agent order and minibatch shuffles.
             Defaults to a draw from torch's global generator.
+        extra_cost_critics (Mapping[str, TensorDictModule], optional):
+            ``{name: V_{C_name}(s)}``, one per extra constraint (needs
+            ``cost_critic``); each writes its own value key, e.g.
+            ``make_critic(env, value_key="cost_value_spacing")``. Defaults to
+            the ``estimator``'s (none when the update builds the estimator).
     """
 
     requires_budgets: bool = False
@@ -123,6 +144,7 @@ class SequentialUpdate(nn.Module):
         cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
         mask_key: NestedKey | None = ("collector", "mask"),
         seed: int | None = None,
+        extra_cost_critics: Mapping[str, TensorDictModule] | None = None,
     ):
         super().__init__()
         if not isinstance(policy, MultiAgentPolicy):
@@ -149,6 +171,8 @@ class SequentialUpdate(nn.Module):
         self.reward_critic = reward_critic
         self.cost_critic = cost_critic
         if estimator is None:
+            extra_cost_critics = dict(extra_cost_critics or {})
+            extra_norms = {name: PopArtValueNorm(shape=1) for name in extra_cost_critics}
             estimator = RewardCostGAE(
                 reward_critic,
                 cost_critic,
@@ -158,12 +182,21 @@ class SequentialUpdate(nn.Module):
                 cost_value_norm=PopArtValueNorm(shape=1)
                 if value_norm and cost_critic is not None
                 else None,
+                extra_cost_critics=extra_cost_critics,
+                extra_cost_value_norms=extra_norms if value_norm else None,
             )
         elif (
             estimator.reward_critic is not reward_critic or estimator.cost_critic is not cost_critic
         ):
             raise ValueError(
                 "estimator must be built on the same reward_critic and cost_critic as the update."
+            )
+        elif extra_cost_critics is not None and dict(estimator.extra_cost_critics) != dict(
+            extra_cost_critics
+        ):
+            raise ValueError(
+                "estimator must be built on the same extra_cost_critics as the update, got "
+                f"{list(estimator.extra_cost_critics)} and {list(extra_cost_critics)}."
             )
         self.estimator = estimator
         self.gamma = estimator.gamma
@@ -175,7 +208,9 @@ class SequentialUpdate(nn.Module):
         self.huber_delta = huber_delta
         self.cost_surrogate_type = cost_surrogate_type
         self.mask_key = None if mask_key is None else unravel_key(mask_key)
+        self.extra_cost_critics = estimator.extra_cost_critics
         critics = [reward_critic] + ([cost_critic] if cost_critic is not None else [])
+        critics += list(self.extra_cost_critics.values())
         self.critic_optimizers = [
             torch.optim.Adam(c.parameters(), lr=critic_lr, eps=1e-5) for c in critics
         ]
@@ -208,6 +243,11 @@ class SequentialUpdate(nn.Module):
     def n_agents(self) -> int:
         return self.policy.n_agents
 
+    @property
+    def cost_names(self) -> tuple[str, ...]:
+        """The constraints: ``("cost", *extra_cost_critics)``, ``()`` without a cost critic."""
+        return self.estimator.cost_names
+
     def _actor_keys(self, agent: int):
         actor = self.policy.actors[agent]
         return actor.in_keys, actor.dist_sample_keys[0], actor.log_prob_keys[0]
@@ -220,10 +260,18 @@ class SequentialUpdate(nn.Module):
 
     def _check_budgets(self, budgets):
         n = self.n_agents
+        if budgets is not None and len(self.cost_names) > 1:
+            return budget_table(budgets, n_agents=n, constraint_names=self.cost_names)
         if budgets is None:
             if self.requires_budgets:
+                shape = f"[n_agents] = [{n}]"
+                if len(self.cost_names) > 1:
+                    shape = (
+                        f"[n_agents, n_constraints] = [{n}, {len(self.cost_names)}] (columns "
+                        f"{list(self.cost_names)})"
+                    )
                 raise ValueError(
-                    f"{type(self).__name__} needs budgets: a tensor of shape [n_agents] = [{n}] "
+                    f"{type(self).__name__} needs budgets: a tensor of shape {shape} "
                     "of per-agent "
                     "cost budgets c_i in discounted-episode-cost units, summing to d = u - J_C."
                 )
@@ -263,7 +311,6 @@ class SequentialUpdate(nn.Module):
             if mask.dtype is not torch.bool:
                 raise TypeError(f"the mask at {self.mask_key!r} must be boolean, got {mask.dtype}.")
             mask = mask.reshape(n_samples, -1).all(-1)
-        has_cost = self.cost_critic is not None
         agent_data = []
         for agent, view in enumerate(self.policy.views):
             in_keys, action_key, _ = self._actor_keys(agent)
@@ -274,23 +321,22 @@ class SequentialUpdate(nn.Module):
                     n_samples, 1
                 ),
             )
-            if has_cost:
+            for name in self.cost_names:
+                key = constraint_key(keys.cost_advantage, name)
                 data.set(
-                    COST_ADVANTAGE,
-                    self._per_agent(
-                        batch.get(keys.cost_advantage), agent, bd, keys.cost_advantage
-                    ).reshape(n_samples, 1),
+                    constraint_key(COST_ADVANTAGE, name),
+                    self._per_agent(batch.get(key), agent, bd, key).reshape(n_samples, 1),
                 )
             if mask is not None:
                 data.set(self.mask_key, mask)
             agent_data.append(data)
         critic_keys = list(self.reward_critic.in_keys) + [self.estimator.reward_value_key]
-        if has_cost:
-            critic_keys += list(self.cost_critic.in_keys) + [self.estimator.cost_value_key]
-        critic_data = batch.select(*dict.fromkeys(critic_keys)).reshape(n_samples)
         targets = [self._team(batch.get(keys.value_target), bd).reshape(n_samples, 1)]
-        if has_cost:
-            targets.append(self._team(batch.get(keys.cost_value_target), bd).reshape(n_samples, 1))
+        for name, critic, _, value_key in self.estimator._cost_parts():
+            critic_keys += list(critic.in_keys) + [value_key]
+            target = batch.get(constraint_key(keys.cost_value_target, name))
+            targets.append(self._team(target, bd).reshape(n_samples, 1))
+        critic_data = batch.select(*dict.fromkeys(critic_keys)).reshape(n_samples)
         return agent_data, critic_data, targets, mask
 
     # -- the iteration ---------------------------------------------------------
@@ -342,45 +388,46 @@ class SequentialUpdate(nn.Module):
                 # k3 estimator of KL(old || new): non-negative, low variance.
                 row["kl"] = masked_mean(torch.where(finite, ratio - 1 - log_ratio, 0.0), mask)
                 l_c = None
-                if COST_ADVANTAGE in data.keys():
-                    l_c = cost_surrogate(
-                        ratio,
-                        factor,
-                        data.get(COST_ADVANTAGE),
-                        mask=mask,
-                        surrogate_type=self.cost_surrogate_type,
+                if self.cost_names:
+                    l_c = torch.stack(
+                        [
+                            cost_surrogate(
+                                ratio,
+                                factor,
+                                data.get(constraint_key(COST_ADVANTAGE, name)),
+                                mask=mask,
+                                surrogate_type=self.cost_surrogate_type,
+                            )
+                            for name in self.cost_names
+                        ]
                     )
-                    row["cost_surrogate"] = l_c
+                    l_c = l_c[0] if len(self.cost_names) == 1 else l_c
+                    row.update(per_constraint("cost_surrogate", l_c, self.cost_names))
                 if budget is not None:
-                    row["budget"] = budget.clone()
-                    row["budget_per_step"] = episode_to_step_budget(budget, self.gamma)
+                    row.update(per_constraint("budget", budget.clone(), self.cost_names))
+                    row.update(
+                        per_constraint(
+                            "budget_per_step",
+                            episode_to_step_budget(budget, self.gamma),
+                            self.cost_names,
+                        )
+                    )
                 row.update(self._after_agent(agent, l_c, budget))
                 factor = factor * ratio
             rows[agent] = row
 
+        critics = [
+            (self.reward_critic, self.estimator.reward_value_norm, self.estimator.reward_value_key)
+        ]
+        critics += [part[1:] for part in self.estimator._cost_parts()]
+        # diagnostics loss_reward_critic, loss_cost_critic, loss_cost_spacing_critic...
+        fit_names = ["reward", *(constraint_key("cost", name) for name in self.cost_names)]
         fits = [
-            CriticFit(
-                "reward",
-                self.reward_critic,
-                self.estimator.reward_value_key,
-                self.estimator.reward_value_norm,
-                self.critic_optimizers[0],
-                targets[0],
-                critic_data.get(self.estimator.reward_value_key),
+            CriticFit(name, critic, value_key, norm, optimizer, target, critic_data.get(value_key))
+            for name, (critic, norm, value_key), optimizer, target in zip(
+                fit_names, critics, self.critic_optimizers, targets, strict=True
             )
         ]
-        if self.cost_critic is not None:
-            fits.append(
-                CriticFit(
-                    "cost",
-                    self.cost_critic,
-                    self.estimator.cost_value_key,
-                    self.estimator.cost_value_norm,
-                    self.critic_optimizers[1],
-                    targets[1],
-                    critic_data.get(self.estimator.cost_value_key),
-                )
-            )
         critic_diag = fit_critics(
             fits,
             critic_data,
@@ -471,6 +518,14 @@ class SequentialHAPPOUpdate(SequentialUpdate):
     ``loss_cost_critic``, ``explained_variance_reward`` / ``_cost``,
     ``skipped_steps``; ``"skipped_steps"``.
 
+    With ``extra_cost_critics={"spacing": V_spacing}`` (see
+    :class:`SequentialUpdate`), ``budgets`` is a ``[n_agents, n_constraints]``
+    table or ``{"cost": [n_agents], "spacing": [n_agents]}``; every agent's
+    :class:`HAPPOLoss` gets one multiplier per constraint, and the
+    diagnostics add ``cost_surrogate_spacing``, ``lagrange_multiplier_spacing``,
+    ``budget_spacing``, ``budget_per_step_spacing`` per agent and
+    ``loss_cost_spacing_critic``, ``explained_variance_cost_spacing``.
+
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -530,6 +585,10 @@ class SequentialHAPPOUpdate(SequentialUpdate):
             raise ValueError(
                 "lagrangian=True needs a cost_critic (V_C) to estimate the cost advantage."
             )
+        if kwargs.get("extra_cost_critics") and not lagrangian:
+            raise ValueError(
+                "extra_cost_critics are Lagrangian constraints: they need lagrangian=True."
+            )
         super().__init__(
             policy,
             reward_critic,
@@ -559,6 +618,7 @@ class SequentialHAPPOUpdate(SequentialUpdate):
                 multiplier_max=multiplier_max,
                 rescale_advantage=rescale_advantage,
                 cost_surrogate_type=cost_surrogate_type,
+                extra_costs=tuple(self.extra_cost_critics) if lagrangian else (),
                 # the loss uses the actor's own parameters: one optimiser per agent
                 functional=False,
             )
@@ -624,4 +684,8 @@ class SequentialHAPPOUpdate(SequentialUpdate):
     def _after_agent(self, agent, cost_surrogate, budget):
         if not self.lagrangian:
             return {}
-        return {"lagrange_multiplier": self.losses[agent].update_multiplier(cost_surrogate)}
+        loss = self.losses[agent]
+        if len(self.cost_names) == 1:
+            return {"lagrange_multiplier": loss.update_multiplier(cost_surrogate)}
+        lambdas = loss.update_multipliers(cost_surrogate)
+        return per_constraint("lagrange_multiplier", lambdas, self.cost_names)

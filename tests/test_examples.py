@@ -1,0 +1,146 @@
+"""Each example in examples/ runs in its smoke mode and does what its docstring says."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_collab.envs import make_env
+from torchrl_collab.modules import make_agent_actors
+
+torch.set_num_threads(1)
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+TABLE_KEYS = {"scene", "trials", "collision_rate", "arrival_rate", "straightness", "time_s"}
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def read_json(path):
+    assert path.is_file(), path
+    return json.loads(path.read_text())
+
+
+def test_compose_recipe(tmp_path):
+    result, history = load("compose_recipe").main(["--smoke", "--run-dir", str(tmp_path)])
+    assert len(history) == 2
+    for row in history:  # the fixed 0.8 / 0.2 split of d, whatever its sign
+        assert row["share/0"] == pytest.approx(0.8) and row["share/1"] == pytest.approx(0.2)
+        assert row["budget/0"] + row["budget/1"] == pytest.approx(row["d"], abs=1e-5)
+        assert row["budget/0"] == pytest.approx(0.8 * row["d"], abs=1e-5)
+        for i in range(2):
+            lam = row[f"agents/lagrange_multiplier/{i}"]
+            assert math.isfinite(lam) and lam >= 0
+        assert math.isfinite(row["critic/loss_reward_critic"])
+    # smoke episodes are 12 steps: some ended, so d = u - J_C uses the measured J_C
+    assert history[-1]["d"] == pytest.approx(5.0 - history[-1]["J_C"])
+    assert TABLE_KEYS <= set(read_json(tmp_path / "eval.json"))
+    assert result.trials == 2
+    assert (tmp_path / "logs" / "compose_recipe" / "scalars" / "d.csv").is_file()
+    # the checkpoint restores into a freshly built policy
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    policy = make_agent_actors(make_env("gate", num_envs=1, num_threads=1), num_cells=[32, 32])
+    policy.load_state_dict(saved["policy"])
+
+
+def test_spacing_cost_transform_matches_the_stretch_and_sums_per_episode():
+    extend = load("extend_loss")
+    env = make_env("gate", num_envs=3, seed=0, max_steps=5, num_threads=1)
+    anchors = torch.as_tensor(env.base_env.team.anchors())
+    env.append_transform(extend.SpacingCost(torch.cdist(anchors, anchors), tolerance=0.002,
+                                            weight=2.0))
+    check_env_specs(env)  # the transform's specs match what it writes
+    td = env.rollout(12, break_when_any_done=False)  # episodes of 5 steps, then resets
+    nxt = td["next"]
+    position = nxt["agents", "position"]
+    stretch = ((position[..., 0, :] - position[..., 1, :]).norm(dim=-1) - 1.2).abs()
+    term = 2.0 * (stretch > 0.002).float().unsqueeze(-1)
+    torch.testing.assert_close(nxt["cost_terms", "spacing"], term)
+    torch.testing.assert_close(nxt["agents", "cost_spacing"],
+                               term.unsqueeze(-2).expand(3, 12, 2, 1))
+    assert term.sum() > 0  # the tolerance is tight enough to be hit
+    # the episode sum restarts after each episode end (steps 0-4, 5-9, 10-11)
+    expected = torch.cat([term[:, a:b].cumsum(1) for a, b in ((0, 5), (5, 10), (10, 12))], 1)
+    torch.testing.assert_close(nxt["episode", "cost_spacing"], expected)
+    # the paper's cost is untouched by the new one
+    paper = nxt["cost_terms", "collision"] + nxt["cost_terms", "opposing_command"]
+    torch.testing.assert_close(nxt["agents", "cost"][..., 0, :], paper)
+
+
+def test_extend_loss(tmp_path):
+    # an unreachable spacing limit and a slack paper limit: only the spacing multipliers rise
+    argv = ["--smoke", "--run-dir", str(tmp_path), "--spacing-limit", "-50", "--cost-limit",
+            "1000"]
+    result, history = load("extend_loss").main(argv)
+    last = history[-1]
+    for i in range(2):
+        assert last[f"agents/lagrange_multiplier_spacing/{i}"] > 0
+        assert last[f"agents/lagrange_multiplier/{i}"] == 0
+    for row in history:  # each constraint's budgets sum to its own d
+        for name, suffix in (("cost", ""), ("spacing", "_spacing")):
+            total = row[f"agents/budget{suffix}/0"] + row[f"agents/budget{suffix}/1"]
+            assert total == pytest.approx(row[f"d/{name}"], rel=1e-5)
+            assert row[f"agents/budget_per_step{suffix}/0"] == pytest.approx(
+                0.01 * row[f"agents/budget{suffix}/0"], rel=1e-4)
+        assert math.isfinite(row["critic/loss_cost_spacing_critic"])
+    assert last["J/spacing"] >= 0 and last["d/spacing"] == pytest.approx(-50 - last["J/spacing"])
+    assert len(read_json(tmp_path / "history.json")) == len(history)
+    assert TABLE_KEYS <= set(read_json(tmp_path / "eval.json"))
+
+
+def test_three_robots(tmp_path):
+    result, trainer = load("three_robots").main(["--smoke", "--run-dir", str(tmp_path)])
+    assert trainer.policy.n_agents == 3 and len(trainer.update.losses) == 3
+    assert len(trainer.history) == 4
+    for row in trainer.history:  # three budgets on the simplex of d
+        shares = [row[f"share/{i}"] for i in range(3)]
+        budgets = [row[f"budget/{i}"] for i in range(3)]
+        assert sum(shares) == pytest.approx(1.0) and min(shares) >= 0.1 - 1e-9
+        assert sum(budgets) == pytest.approx(row["d"], abs=1e-4)
+        assert all(row[f"agents/lagrange_multiplier/{i}"] >= 0 for i in range(3))
+    # three iterations with finished episodes were observed, so the last round used the GP
+    assert trainer.allocator.diagnostics()["observations"] == 3
+    assert trainer.allocator.last_reason == "gp"
+    assert result.robot_paths.shape[-2] == 3
+    assert read_json(tmp_path / "eval.json")["trials"] == 2
+    assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "config.json").is_file()
+
+
+def test_collision_penalty_becomes_a_cost():
+    other = load("other_env")
+    transform = other.CollisionPenaltyAsCost("agents")
+    reward = torch.tensor([[0.5], [0.5]]).expand(2, 2, 1).clone()
+    penalty = torch.tensor([[-2.0], [0.0]]).expand(2, 2, 1).clone()  # env 0: two contacts
+    root = transform._reset(TensorDict(), TensorDict({"agents": TensorDict({}, [2, 2])}, [2]))
+    nxt = TensorDict({("agents", "reward"): reward, ("agents", "info", "collision_rew"): penalty},
+                     [2])
+    nxt = transform._step(root, nxt)
+    torch.testing.assert_close(nxt["agents", "cost"], -penalty)  # a cost, >= 0
+    torch.testing.assert_close(nxt["agents", "reward"], reward - penalty)  # no longer a penalty
+    again = transform._step(nxt, nxt.clone())
+    torch.testing.assert_close(again["agents", "episode_cost"], torch.tensor(
+        [[4.0], [0.0]]).expand(2, 2, 1))
+
+
+def test_other_env_vmas(tmp_path):
+    pytest.importorskip("vmas", reason="the VMAS example needs `pip install vmas`")
+    result, history = load("other_env").main(["--smoke", "--run-dir", str(tmp_path)])
+    assert {"passed_rate", "collision_rate", "episode_reward", "episode_cost"} <= set(
+        read_json(tmp_path / "eval.json"))
+    assert 0 <= result["collision_rate"] <= 100 and result["episode_cost"] >= 0
+    for row in history:
+        assert row["agents/budget/0"] + row["agents/budget/1"] == pytest.approx(row["d"])
+        assert all(row[f"agents/lagrange_multiplier/{i}"] >= 0 for i in range(2))
+        assert math.isfinite(row["critic/loss_cost_critic"])
+        assert row["order/0"] in (0, 1)
+    assert history[-1]["J_C"] is not None  # smoke episodes (6 steps) ended
