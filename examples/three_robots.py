@@ -29,30 +29,13 @@ import torch
 
 from torchrl_collab.allocation import EIAllocator
 from torchrl_collab.envs import TeamSpec, make_env
-from torchrl_collab.evaluation import evaluate
-from torchrl_collab.training import Trainer, TrainConfig, build_policy_and_update, parse_config
+from torchrl_collab.training import TrainConfig, Trainer, build_policy_and_update, parse_config
 
 DEFAULTS = dict(total_frames=4_000_000, run_dir="runs/three_robots")
 # Four tiny iterations with 12-step episodes: enough observations for the GP to be used.
 SMOKE = dict(total_frames=512, num_envs=8, rollout_steps=16, eval_trials=2, epochs=1,
              minibatches=1, hidden=(32, 32), num_threads=1, progress=False)
 SMOKE_MAX_STEPS = 12
-
-
-class TeamTrainer(Trainer):
-    """The library's Trainer, evaluated on the team it trained (not the default two robots)."""
-
-    def __init__(self, *args, team: TeamSpec, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.team = team
-
-    def finish(self):
-        cfg = self.config
-        result = evaluate(self.policy, scene=cfg.scene, trials=cfg.eval_trials,
-                          seed=cfg.evaluation_seed, env_kwargs={"team": self.team})
-        result.save(self.run_dir / "eval.json")
-        self.plot(result)
-        return result
 
 
 def main(argv=None):
@@ -75,7 +58,7 @@ def main(argv=None):
     allocator = EIAllocator(3, window=config.allocator_window, min_share=config.min_share,
                             acquisition=config.acquisition, reward_weight=config.reward_weight,
                             cost_weight=config.cost_weight, seed=config.seed)
-    trainer = TeamTrainer(config, env, policy, update, allocator=allocator, team=team)
+    trainer = Trainer(config, env, policy, update, allocator=allocator)
     result = trainer.train()
 
     for row in trainer.history[-3:]:  # the last budgets: three shares of d, summing to d

@@ -90,8 +90,10 @@ def test_extend_loss(tmp_path):
         for name, suffix in (("cost", ""), ("spacing", "_spacing")):
             total = row[f"agents/budget{suffix}/0"] + row[f"agents/budget{suffix}/1"]
             assert total == pytest.approx(row[f"d/{name}"], rel=1e-5)
+            horizon = row["budget_horizon"]
+            assert 1 <= horizon <= 100
             assert row[f"agents/budget_per_step{suffix}/0"] == pytest.approx(
-                0.01 * row[f"agents/budget{suffix}/0"], rel=1e-4)
+                row[f"agents/budget{suffix}/0"] / horizon, rel=1e-4)
         assert math.isfinite(row["critic/loss_cost_spacing_critic"])
     assert last["J/spacing"] >= 0 and last["d/spacing"] == pytest.approx(-50 - last["J/spacing"])
     assert len(read_json(tmp_path / "history.json")) == len(history)

@@ -229,7 +229,9 @@ def test_sequential_update_keeps_one_budget_and_multiplier_per_agent_and_constra
     assert agents["lagrange_multiplier_spacing"].shape == (n,)
     torch.testing.assert_close(agents["budget"], budgets[:, 0])
     torch.testing.assert_close(agents["budget_spacing"], budgets[:, 1])
-    torch.testing.assert_close(agents["budget_per_step_spacing"], 0.01 * budgets[:, 1])
+    horizon = diag["budget_horizon"].item()
+    assert 1 <= horizon < 100  # the synthetic batch has episode ends
+    torch.testing.assert_close(agents["budget_per_step_spacing"], budgets[:, 1] / horizon)
     assert (agents["lagrange_multiplier_spacing"] > 0).all()  # over budget: rose
     assert (agents["lagrange_multiplier"] == 0).all()  # slack: stayed at 0
     assert torch.isfinite(agents["cost_surrogate_spacing"]).all()

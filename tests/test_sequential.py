@@ -9,6 +9,7 @@ from torchrl_collab.modules import AgentView, MultiAgentPolicy, make_actor, make
 from torchrl_collab.objectives import (
     MAPPOUpdate,
     SequentialHAPPOUpdate,
+    effective_horizon,
     flatten_diagnostics,
     make_mappo_modules,
 )
@@ -132,14 +133,17 @@ def test_multipliers_rise_over_budget_and_stay_zero_under():
     diag = update(batch, budgets=torch.tensor([-100.0, -50.0]))  # J_C far above u
     lam = diag["agents", "lagrange_multiplier"]
     assert (lam > 0).all()
-    expected = (diag["agents", "cost_surrogate"] - 0.01 * torch.tensor([-100.0, -50.0])).clamp_min(
-        0
-    )
+    # per-step budgets: c_i / H with H the discounted length of the batch's mean episode
+    length = batch.numel() / batch["next", "done"].sum().item()
+    assert diag["budget_horizon"].item() == pytest.approx(effective_horizon(0.99, length))
+    per_step = torch.tensor([-100.0, -50.0]) / effective_horizon(0.99, length)
+    expected = (diag["agents", "cost_surrogate"] - per_step).clamp_min(0)
     torch.testing.assert_close(lam, expected)
     for _ in range(3):
         diag = update(batch, budgets=torch.tensor([1e4, 1e4]))  # far below: back to 0, not below
     assert (diag["agents", "lagrange_multiplier"] == 0).all()
-    torch.testing.assert_close(diag["agents", "budget_per_step"], torch.tensor([100.0, 100.0]))
+    torch.testing.assert_close(diag["agents", "budget_per_step"],
+                               torch.tensor([1e4, 1e4]) / effective_horizon(0.99, length))
 
 
 def test_budgets_agents_and_hyperparameters_are_validated():
@@ -287,3 +291,28 @@ def test_penalty_happo_and_mappo_share_the_call_signature_and_layout():
     ):
         assert key in d_happo.keys(True) and key in d_mappo.keys(True), key
         assert d_happo[key].shape == d_mappo[key].shape, key
+
+
+def test_budget_horizon_episode_vs_discounted():
+    policy, rc, cc = team()
+    batch = collect(policy, T=12)
+    done = torch.zeros(6, 12, 1, dtype=torch.bool)
+    done[:, 3::4] = True  # every env ends an episode every 4 steps: L = 4
+    batch["next", "done"] = done
+    batch["next", "terminated"] = done.clone()
+    budgets = torch.tensor([2.0, 1.0])
+    diag = SequentialHAPPOUpdate(policy, rc, cc, seed=0)(batch, budgets=budgets)
+    horizon = (1 - 0.99**4) / (1 - 0.99)  # L = 4 steps per episode
+    assert diag["budget_horizon"].item() == pytest.approx(horizon)
+    torch.testing.assert_close(diag["agents", "budget_per_step"], budgets / horizon)
+    discounted = SequentialHAPPOUpdate(policy, rc, cc, seed=0, budget_horizon="discounted")
+    diag = discounted(batch, budgets=budgets)
+    torch.testing.assert_close(diag["agents", "budget_per_step"], budgets * (1 - 0.99))
+    # no episode ended: the infinite-horizon conversion
+    batch["next", "done"] = torch.zeros_like(done)
+    batch["next", "terminated"] = torch.zeros_like(done)
+    diag = SequentialHAPPOUpdate(policy, rc, cc, seed=0)(batch, budgets=budgets)
+    assert diag["budget_horizon"].item() == pytest.approx(100.0)
+    torch.testing.assert_close(diag["agents", "budget_per_step"], budgets * (1 - 0.99))
+    with pytest.raises(ValueError, match="budget_horizon"):
+        SequentialHAPPOUpdate(policy, rc, cc, budget_horizon="weekly")

@@ -1,6 +1,7 @@
 """Batched MuJoCo transport environments and the paper's reward, cost and metric transforms."""
 
 from torchrl_collab.envs.controllers import LowLevelController, PlanarVelocityController
+from torchrl_collab.envs.factory import PAPER_WEIGHTS, make_env
 from torchrl_collab.envs.scenes import (
     SCENES,
     Obstacle,
@@ -22,7 +23,6 @@ from torchrl_collab.envs.transforms import (
     OpposingCommandCost,
 )
 from torchrl_collab.envs.transport import ROBOT_FEATURES, TransportEnv
-from torchrl_collab.envs.factory import PAPER_WEIGHTS, make_env
 
 __all__ = [
     "CollisionCost",

@@ -8,6 +8,6 @@ import warnings
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    from dm_control import mjcf  # noqa: F401
+    from dm_control import mjcf
 
 __all__ = ["mjcf"]

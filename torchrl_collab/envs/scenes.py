@@ -27,8 +27,8 @@ Examples:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 
@@ -196,7 +196,7 @@ def corridor(length: float = 2.7, width: float = 1.3, corner_deg: float = 117.0)
         raise ValueError(f"corridor: width must be in (0, length={length}), got {width}")
     turn = math.pi - math.radians(corner_deg)  # heading change at the corner (left turn)
     d1, d2 = (1.0, 0.0), (math.cos(turn), math.sin(turn))
-    n1, n2 = (0.0, 1.0), (-math.sin(turn), math.cos(turn))
+    n2 = (-math.sin(turn), math.cos(turn))  # left normal of the second corridor
     corner = (length, 0.0)
     exit_ = (corner[0] + length * d2[0], corner[1] + length * d2[1])
     obstacles = []

@@ -130,7 +130,7 @@ class TeamSpec:
         return max(reach, float(np.linalg.norm(anchors, axis=-1).max()) + self.payload_radius)
 
 
-def add_team(root: "mjcf.RootElement", team: TeamSpec, controller) -> None:
+def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
     """Add the team's bodies, joints, sensors and equalities to ``root``.
 
     ``controller`` adds the actuators that track the velocity commands (see
@@ -192,7 +192,7 @@ def add_team(root: "mjcf.RootElement", team: TeamSpec, controller) -> None:
         )
 
 
-def add_collision_sensors(root: "mjcf.RootElement", team: TeamSpec) -> list[str]:
+def add_collision_sensors(root: mjcf.RootElement, team: TeamSpec) -> list[str]:
     """Contact sensors (count of contacts inside each collision-point site); returns their names.
 
     The robots' points come first (robot-major, 4 each), then the payload's.
@@ -208,7 +208,7 @@ def add_collision_sensors(root: "mjcf.RootElement", team: TeamSpec) -> list[str]
     return names
 
 
-def add_range_sensors(root: "mjcf.RootElement", team: TeamSpec, num_rays: int, cutoff: float):
+def add_range_sensors(root: mjcf.RootElement, team: TeamSpec, num_rays: int, cutoff: float):
     """``num_rays`` horizontal range finders per robot, evenly spread in its body frame."""
     for i in range(team.n_robots):
         body = root.find("body", f"robot{i}")

@@ -10,7 +10,6 @@ on zero-copy views of MuJoCo's state rows; no per-env Python loop runs in
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import mujoco

@@ -22,6 +22,7 @@ from torchrl_collab.objectives.lagrangian import (
     COST_SURROGATE_TYPES,
     LagrangeMultiplier,
     cost_surrogate,
+    effective_horizon,
     episode_to_step_budget,
 )
 from torchrl_collab.objectives.macpo import MACPOUpdate, conjugate_gradient, cpo_direction
@@ -48,6 +49,7 @@ __all__ = [
     "constraint_key",
     "cost_surrogate",
     "cpo_direction",
+    "effective_horizon",
     "episode_to_step_budget",
     "flatten_diagnostics",
     "make_mappo_modules",

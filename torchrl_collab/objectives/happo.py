@@ -212,6 +212,7 @@ class HAPPOLoss(ClipPPOLoss):
         )
         self.lagrangian = lagrangian
         self.gamma = float(gamma)
+        self.episode_length: float | None = None  # set with each budget
         self.rescale_advantage = rescale_advantage
         self.cost_surrogate_type = cost_surrogate_type
         self.multiplier = LagrangeMultiplier(
@@ -319,12 +320,15 @@ class HAPPOLoss(ClipPPOLoss):
             raise ValueError(f"{what} must be {expected}, got {values}.")
         return values.reshape(-1)
 
-    def set_budget(self, budget) -> None:
-        """Set ``c_i``, in discounted-episode-cost units (a share of ``d = u - J_C``).
+    def set_budget(self, budget, *, episode_length: float | None = None) -> None:
+        """Set ``c_i``, in episode-cost units (a share of ``d = u - J_C``).
 
         With ``extra_costs``: one budget per constraint, a ``[n_constraints]``
         tensor (order of :attr:`constraint_names`) or ``{name: budget}``.
+        ``episode_length`` (mean steps per episode, ``None``: infinite) sets the
+        per-step conversion, see :func:`~torchrl_collab.objectives.effective_horizon`.
         """
+        self.episode_length = episode_length
         budget = self._per_constraint(budget, "budget")
         if not bool(torch.isfinite(budget).all()):
             raise ValueError(f"budget must be finite, got {budget.tolist()}.")
@@ -334,8 +338,9 @@ class HAPPOLoss(ClipPPOLoss):
 
     @property
     def budget_per_step(self) -> torch.Tensor:
-        """``(1 - gamma) * budget``: the bound on the per-step cost surrogate."""
-        return episode_to_step_budget(self.budget, self.gamma)
+        """``budget / H``: the bound on the per-step cost surrogate (``H = 1/(1-gamma)`` for
+        endless episodes)."""
+        return episode_to_step_budget(self.budget, self.gamma, self.episode_length)
 
     def update_multiplier(self, cost_surrogate_value: torch.Tensor) -> torch.Tensor:
         """``lambda_i <- clamp(lambda_i + alpha (L_C^i - (1 - gamma) c_i), 0, max)``; returns it."""
@@ -352,7 +357,8 @@ class HAPPOLoss(ClipPPOLoss):
         if not self.lagrangian:
             raise RuntimeError("update_multipliers needs HAPPOLoss(lagrangian=True).")
         surrogates = self._per_constraint(cost_surrogates, "cost_surrogates")
-        residuals = surrogates - episode_to_step_budget(self.budgets, self.gamma)
+        residuals = surrogates - episode_to_step_budget(self.budgets, self.gamma,
+                                                        self.episode_length)
         multipliers = [self.multiplier, *self.extra_multipliers.values()]
         return torch.stack([m.update(r) for m, r in zip(multipliers, residuals, strict=True)])
 
@@ -441,7 +447,7 @@ class HAPPOLoss(ClipPPOLoss):
             if self.lagrangian:
                 ratio = self._last_log_weight.exp()
                 budgets = self.budgets
-                per_step = episode_to_step_budget(budgets, self.gamma)
+                per_step = episode_to_step_budget(budgets, self.gamma, self.episode_length)
                 for k, name in enumerate(self.constraint_names):
                     td_out.set(constraint_key("lagrange_multiplier", name), lambdas[k].clone())
                     td_out.set(constraint_key("budget", name), budgets[k].clone())

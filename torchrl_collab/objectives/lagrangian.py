@@ -24,6 +24,21 @@ the action expectation by an importance ratio, so
     \iff \mathbb{E}_{s \sim d^\pi, a \sim \pi}[r\,A_C] \le (1-\gamma)(u - J_C(\pi))
     = (1-\gamma)\, d .
 
+Episodes that end
+-----------------
+In an episodic task (the transport episodes end at arrival, after about 30
+steps, or at the 200-step limit) the sum runs over the episode only, and the
+batch samples its steps uniformly rather than by discounted weight. The batch
+average ``E[r A_C]`` times the expected discounted episode length
+``H = E[(1 - gamma^L) / (1 - gamma)]`` estimates ``J_C(pi') - J_C(pi)``, so the
+per-step budget is ``c_i / H`` (:func:`effective_horizon`); ``H = 1 / (1 - gamma)``
+only when episodes never end. With ``L = 30`` and ``gamma = 0.99`` that is
+``c_i / 26`` instead of ``c_i / 100``: the infinite-horizon conversion (the one
+SafePO uses) would make the budget four times too small next to the surrogate,
+and the constraint nearly blind to the level of ``J_C``.
+:class:`~torchrl_collab.objectives.SequentialUpdate` estimates ``L`` from each
+batch (samples per episode end).
+
 With :math:`\sum_i c_i = d`, agent ``i``'s constraint is
 :math:`L_C^i \le (1-\gamma)\,c_i` and its multiplier moves with the residual
 :math:`L_C^i - (1-\gamma)\,c_i` (SafePO writes the joint version as
@@ -54,6 +69,7 @@ policy-gradient term uses.
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
@@ -65,22 +81,46 @@ __all__ = [
     "COST_SURROGATE_TYPES",
     "LagrangeMultiplier",
     "cost_surrogate",
+    "effective_horizon",
     "episode_to_step_budget",
 ]
 
 COST_SURROGATE_TYPES = ("marginal", "weighted")
 
 
-def episode_to_step_budget(budget, gamma: float):
-    """A budget in discounted-episode-cost units, in per-step units: ``(1 - gamma) * budget``.
+def effective_horizon(gamma: float, episode_length: float | None = None) -> float:
+    """Expected discounted number of steps of an episode: ``(1 - gamma^L) / (1 - gamma)``.
+
+    ``episode_length`` ``L`` is the mean episode length in steps; ``None`` (or
+    ``inf``) is the infinite-horizon ``1 / (1 - gamma)``.
+
+    Example:
+        >>> round(effective_horizon(0.99), 6), round(effective_horizon(0.99, 30), 2)
+        (100.0, 26.03)
+    """
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma must be in [0, 1), got {gamma!r}.")
+    if episode_length is None or math.isinf(episode_length):
+        return 1.0 / (1.0 - gamma)
+    if not episode_length >= 1:
+        raise ValueError(f"episode_length must be None or >= 1 step, got {episode_length!r}.")
+    return (1.0 - gamma**episode_length) / (1.0 - gamma)
+
+
+def episode_to_step_budget(budget, gamma: float, episode_length: float | None = None):
+    """A budget in episode-cost units, in per-step units: ``budget / H``.
+
+    ``H`` is :func:`effective_horizon`: ``1 / (1 - gamma)`` for an infinite
+    horizon (so ``(1 - gamma) * budget``), less for episodes that end after
+    ``episode_length`` steps on average.
 
     Example:
         >>> episode_to_step_budget(10.0, 0.99)
         0.10000000000000009
+        >>> round(episode_to_step_budget(10.0, 0.99, episode_length=30), 4)
+        0.3842
     """
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"gamma must be in [0, 1), got {gamma!r}.")
-    return (1.0 - gamma) * budget
+    return budget / effective_horizon(gamma, episode_length)
 
 
 def cost_surrogate(

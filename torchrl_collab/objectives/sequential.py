@@ -34,10 +34,13 @@ from torchrl_collab.objectives.happo import HAPPOLoss
 from torchrl_collab.objectives.lagrangian import (
     COST_SURROGATE_TYPES,
     cost_surrogate,
+    effective_horizon,
     episode_to_step_budget,
 )
 
 __all__ = ["SequentialHAPPOUpdate", "SequentialUpdate", "flatten_diagnostics"]
+
+BUDGET_HORIZONS = ("episode", "discounted")
 
 # Entries of the per-agent tensordicts the loop hands to an agent step.
 ADVANTAGE = "advantage"
@@ -111,6 +114,12 @@ class SequentialUpdate(nn.Module):
         huber_delta (float): defaults to ``10.0``.
         cost_surrogate_type (str): ``"marginal"`` or ``"weighted"``, see
             :func:`~torchrl_collab.objectives.cost_surrogate`.
+        budget_horizon (str): how episode-unit budgets become per-step bounds
+            (see :mod:`torchrl_collab.objectives.lagrangian`): ``"episode"``
+            (default) divides by the expected discounted episode length, with
+            the mean length estimated from the batch as samples per episode end
+            (``1 / (1 - gamma)`` when no episode ended); ``"discounted"`` always
+            uses ``1 / (1 - gamma)`` (SafePO's conversion).
         mask_key (NestedKey, optional): boolean entry ``[*B, T]`` marking valid
             steps, if present in a batch. Defaults to ``("collector", "mask")``.
         seed (int, optional): seed of the agent order and minibatch shuffles.
@@ -142,11 +151,17 @@ class SequentialUpdate(nn.Module):
         critic_loss: Literal["huber", "mse"] = "huber",
         huber_delta: float = 10.0,
         cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
+        budget_horizon: Literal["episode", "discounted"] = "episode",
         mask_key: NestedKey | None = ("collector", "mask"),
         seed: int | None = None,
         extra_cost_critics: Mapping[str, TensorDictModule] | None = None,
     ):
         super().__init__()
+        if budget_horizon not in BUDGET_HORIZONS:
+            raise ValueError(f"budget_horizon must be one of {BUDGET_HORIZONS}, "
+                             f"got {budget_horizon!r}.")
+        self.budget_horizon = budget_horizon
+        self.episode_length: float | None = None  # estimated from each batch
         if not isinstance(policy, MultiAgentPolicy):
             raise TypeError(
                 "policy must be a MultiAgentPolicy (see make_agent_actors), got "
@@ -366,6 +381,7 @@ class SequentialUpdate(nn.Module):
                 )
         self.estimator(batch)
         agent_data, critic_data, targets, mask = self._prepare(batch)
+        self.episode_length = self._mean_episode_length(batch, mask)
 
         order = torch.randperm(self.n_agents, generator=self.generator)
         factor = torch.ones(n_samples, 1)
@@ -408,7 +424,7 @@ class SequentialUpdate(nn.Module):
                     row.update(
                         per_constraint(
                             "budget_per_step",
-                            episode_to_step_budget(budget, self.gamma),
+                            episode_to_step_budget(budget, self.gamma, self.episode_length),
                             self.cost_names,
                         )
                     )
@@ -448,10 +464,26 @@ class SequentialUpdate(nn.Module):
                 "agents": agents,
                 "critic": TensorDict(critic_diag, []),
                 "skipped_steps": skipped,
+                # H: budgets in episode units are divided by it (see the lagrangian module)
+                "budget_horizon": torch.tensor(effective_horizon(self.gamma, self.episode_length)),
                 "num_samples": torch.tensor(n_samples),
             },
             [],
         )
+
+    def _mean_episode_length(self, batch: TensorDictBase, mask) -> float | None:
+        """Samples per episode end in ``batch`` (``None``: no episode ended, or ``"discounted"``)."""
+        if self.budget_horizon == "discounted":
+            return None
+        done = batch.get(("next", self.estimator.tensor_keys.done), None)
+        if done is None:
+            return None
+        done = done.reshape(batch.batch_size.numel(), -1).any(-1)
+        if mask is not None:
+            done = done & mask
+        ends = int(done.sum())
+        samples = int(mask.sum()) if mask is not None else done.numel()
+        return samples / ends if ends else None
 
     def _minibatch_counts(self) -> dict[str, int]:
         return {"critic_minibatches": self.critic_minibatches}
@@ -642,7 +674,7 @@ class SequentialHAPPOUpdate(SequentialUpdate):
         optimizer = self.actor_optimizers[agent]
         params = [p for p in self.policy.actors[agent].parameters() if p.requires_grad]
         if self.lagrangian:
-            loss_module.set_budget(budget)
+            loss_module.set_budget(budget, episode_length=self.episode_length)
         mask = data.get(self.mask_key, None) if self.mask_key is not None else None
         stats, last, skipped, empty = [], None, 0, 0
         for _ in range(self.num_epochs):

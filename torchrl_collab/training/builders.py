@@ -55,12 +55,14 @@ def build_policy_and_update(config: TrainConfig, env):
                              gamma=config.gamma, lmbda=config.gae_lambda,
                              critic_lr=config.critic_lr, critic_epochs=config.epochs,
                              critic_minibatches=config.minibatches,
-                             max_grad_norm=config.max_grad_norm, seed=config.seed)
+                             max_grad_norm=config.max_grad_norm,
+                             budget_horizon=config.budget_horizon, seed=config.seed)
         return policy, update
     update = SequentialHAPPOUpdate(
         policy, reward_critic, cost_critic, lagrangian=constrained, lr=config.actor_lr,
         critic_lr=config.critic_lr, multiplier_init=config.lagrangian_init,
-        multiplier_lr=config.lagrangian_lr, multiplier_max=config.lagrangian_max, **common)
+        multiplier_lr=config.lagrangian_lr, multiplier_max=config.lagrangian_max,
+        budget_horizon=config.budget_horizon, **common)
     return policy, update
 
 

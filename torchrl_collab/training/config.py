@@ -55,6 +55,9 @@ class TrainConfig:
     lagrangian_lr: float = field(default=0.05, metadata={"help": "alpha of the lambda update"})
     lagrangian_init: float = 0.0
     lagrangian_max: float = field(default=100.0, metadata={"help": "cap of each lambda"})
+    budget_horizon: str = field(default="episode", metadata={
+        "help": "per-step conversion of budgets: 'episode' (mean episode length) or "
+                "'discounted' (1/(1-gamma))"})
     cost_penalty: float = field(default=0.2, metadata={
         "help": "coefficient of the cost folded into the reward (happo, mappo)"})
 
@@ -77,7 +80,8 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field and its allowed values."""
-        choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS}
+        choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS,
+                   "budget_horizon": ("episode", "discounted")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{_flag(name)} must be one of {list(allowed)}, "
@@ -122,7 +126,7 @@ class TrainConfig:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path) -> "TrainConfig":
+    def load(cls, path: str | Path) -> TrainConfig:
         data = json.loads(Path(path).read_text())
         data["hidden"] = tuple(data.get("hidden", ()))
         known = {f.name for f in dataclasses.fields(cls)}

@@ -230,7 +230,7 @@ class Trainer:
     def _restore(self, state: dict) -> None:
         self.update.load_state_dict(state["update"])
         for name, states in state["optimizers"].items():
-            for optimizer, s in zip(self._optimizers()[name], states):
+            for optimizer, s in zip(self._optimizers()[name], states, strict=True):
                 optimizer.load_state_dict(s)
         gen = getattr(self.update, "generator", None)
         if gen is not None and state["update_generator"] is not None:
@@ -294,8 +294,10 @@ class Trainer:
     def finish(self) -> EvaluationResult | None:
         """Evaluate the policy (Table II row) and draw the run's figures."""
         cfg = self.config
+        base = self.env.base_env if hasattr(self.env, "base_env") else self.env
+        # the team the policy was trained with (e.g. three robots), on unseen seeds
         result = evaluate(self.policy, scene=cfg.scene, trials=cfg.eval_trials,
-                          seed=cfg.evaluation_seed)
+                          seed=cfg.evaluation_seed, env_kwargs={"team": base.team})
         result.save(self.run_dir / "eval.json")
         summary = {**result.row(), "method": cfg.method, "frames": self.frames,
                    "train_time_s": round(self.elapsed, 1), "rollbacks": self.rollbacks}
