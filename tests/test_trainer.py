@@ -1,0 +1,79 @@
+"""Trainer reliability: rollback on a divergent update, stop after repeated ones, J estimates."""
+
+import math
+
+import pytest
+import torch
+
+from torchrl_collab.training import (
+    TrainConfig,
+    Trainer,
+    TrainingDiverged,
+    build_allocator,
+    build_env,
+    build_policy_and_update,
+)
+
+
+def _trainer(tmp_path, **overrides):
+    config = TrainConfig(method="safe_happo", num_envs=4, rollout_steps=20, total_frames=400,
+                         eval_trials=1, hidden=(16,), epochs=1, progress=False,
+                         run_dir=str(tmp_path / "run"), **overrides)
+    env = build_env(config)
+    policy, update = build_policy_and_update(config, env)
+    return Trainer(config, env, policy, update,
+                   allocator=build_allocator(config, env.base_env.n_agents)), env
+
+
+class PoisonOnce:
+    """Wraps an update: on the chosen calls, writes NaN into a parameter after updating."""
+
+    def __init__(self, update, poisoned_calls):
+        self.update, self.poisoned_calls, self.calls = update, set(poisoned_calls), 0
+
+    def __call__(self, batch, budgets):
+        self.calls += 1
+        out = self.update(batch, budgets)
+        if self.calls in self.poisoned_calls:
+            with torch.no_grad():
+                next(self.update.parameters()).fill_(float("nan"))
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self.update, name)
+
+
+def test_a_divergent_update_is_rolled_back_and_training_goes_on(tmp_path):
+    trainer, _ = _trainer(tmp_path)
+    trainer.update = PoisonOnce(trainer.update, poisoned_calls={2})
+    result = trainer.train()
+    assert trainer.rollbacks == 1 and result is not None
+    for p in trainer.update.update.parameters():
+        assert torch.isfinite(p).all()
+    rolled = [r.get("rolled_back", 0.0) for r in trainer.history]
+    assert rolled == [0.0, 1.0, 0.0, 0.0, 0.0]
+
+
+def test_repeated_divergence_stops_with_a_clear_error(tmp_path):
+    trainer, _ = _trainer(tmp_path)
+    trainer.update = PoisonOnce(trainer.update, poisoned_calls=range(1, 100))
+    with pytest.raises(TrainingDiverged, match="consecutive updates"):
+        trainer.train()
+    assert trainer.rollbacks == trainer.max_rollbacks + 1
+    # the checkpoint on disk holds the last good (finite) state
+    saved = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert all(torch.isfinite(v).all() for v in saved["state"]["update"].values()
+               if v.is_floating_point())
+
+
+def test_estimates_come_from_finished_episodes(tmp_path):
+    trainer, env = _trainer(tmp_path)
+    td = env.rollout(200, break_when_any_done=False)  # [4, 200]: every env ends an episode
+    # no finished episode: the estimates stay unset
+    first = trainer.episode_statistics(td[..., :50])
+    assert first["episodes"] == 0 and trainer.estimates["J_C"] is None
+    stats = trainer.episode_statistics(td)
+    done = td["next", "done"].squeeze(-1)
+    expected = td["next", "episode", "cost"][done].mean().item()
+    assert stats["episodes"] == done.sum().item()
+    assert math.isclose(trainer.estimates["J_C"], expected, rel_tol=1e-6)
