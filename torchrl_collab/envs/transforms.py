@@ -81,7 +81,8 @@ class _TeamTerm(Transform):
         value = self.term(tensordict, next_tensordict)
         next_tensordict.set(self.term_key, value)
         team = next_tensordict.get(self.team_key)
-        # [*B, 1] -> [*B, 1, 1]: the same team value for every agent
+        # [*B, 1] -> [*B, 1, 1]: the same team value for every agent. Out of place: the
+        # team tensor may be shared with the input (e.g. an env that returns a constant).
         next_tensordict.set(self.team_key, team + value.unsqueeze(-2))
         return next_tensordict
 

@@ -349,8 +349,8 @@ class TransportEnv(EnvBase):
             raise ValueError(
                 f"('agents', 'action') must have shape {[self.num_envs, self.n_agents, 3]}, "
                 f"got {list(action.shape)}")
-        finite = torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
-        if not bool(finite.all()):
+        if not bool(torch.isfinite(action).all()):
+            finite = torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
             bad = (~finite).nonzero().squeeze(-1).tolist()
             raise ValueError(f"non-finite ('agents', 'action') in envs {bad}")
         command = action.to("cpu", torch.float32).clamp(-self._command_high, self._command_high)
@@ -359,15 +359,15 @@ class TransportEnv(EnvBase):
         self._last_position.copy_(self._qpos[:, self._robot_xy_q].view(-1, self.n_agents, 2))
 
         np.copyto(self._saved_state, self._state_np)
-        warnings_before = self._warning_np[:, :, 1].sum(-1)
         failed = np.zeros(self.num_envs, dtype=bool)
         try:
             self.controller.advance(self.batch, self.frame_skip, record=("sensordata",),
                                     out=self._record)
         except mujoco.batch.SimulationError as err:
             failed[err.ids] = True
-        failed |= self._warning_np[:, :, 1].sum(-1) > warnings_before
-        failed |= ~np.isfinite(self._state_np).all(-1)
+        # Warning counters start at zero at every reset and recovery, so any count is new.
+        failed |= self._warning_np[:, :, 1].any(-1)
+        failed |= ~np.isfinite(self._state_np.sum(-1))  # a NaN or inf anywhere in the row
         if failed.any():
             self._recover(np.flatnonzero(failed))
 

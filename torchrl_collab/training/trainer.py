@@ -57,6 +57,21 @@ class Trainer:
     Keyword Args:
         allocator: the budget allocator, or ``None`` for methods without budgets.
         max_rollbacks: consecutive divergent iterations tolerated before stopping.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_collab.training import (TrainConfig, Trainer, build_allocator,
+        ...                                      build_env, build_policy_and_update)
+        >>> config = TrainConfig(num_envs=4, rollout_steps=10, total_frames=80, eval_trials=1,
+        ...                      hidden=(16,), epochs=1, logger="none", progress=False,
+        ...                      run_dir=tempfile.mkdtemp())
+        >>> env = build_env(config)
+        >>> policy, update = build_policy_and_update(config, env)
+        >>> trainer = Trainer(config, env, policy, update,
+        ...                   allocator=build_allocator(config, n_agents=2))
+        >>> result = trainer.train()  # 2 iterations, then a 1-trial evaluation
+        >>> [row["iteration"] for row in trainer.history], result.trials
+        ([1, 2], 1)
     """
 
     def __init__(self, config: TrainConfig, env, policy, update, *,
