@@ -26,6 +26,7 @@ import json
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -89,6 +90,7 @@ class Trainer:
         self.last_shares: torch.Tensor | None = None
         self.rollbacks = 0
         self._consecutive_rollbacks = 0
+        self._warned_cap = False
         if config.resume:
             self._load(self.run_dir / CHECKPOINT)
         else:
@@ -151,6 +153,7 @@ class Trainer:
                         if isinstance(v, (int, float))})
         diagnostics = self.update(batch, budgets)
         flat = flatten_diagnostics(diagnostics)
+        self._watch_multipliers(flat, row)
         self.frames += batch.numel()
         self.iteration_count += 1
         if self._healthy(flat):
@@ -200,6 +203,18 @@ class Trainer:
             if watched and not math.isfinite(value):
                 return False
         return True
+
+    def _watch_multipliers(self, flat: dict, row: dict) -> None:
+        """Flag multipliers pinned at their cap: the constraint cannot be met at this budget."""
+        cap = self.config.lagrangian_max
+        pinned = [k for k, v in flat.items()
+                  if "lagrange_multiplier" in k and math.isfinite(v) and v >= cap * (1 - 1e-6)]
+        row["lambda_at_cap"] = float(len(pinned))
+        if pinned and not self._warned_cap:
+            self._warned_cap = True
+            warnings.warn(f"Lagrange multipliers reached --lagrangian-max={cap} ({pinned}); the "
+                          "cost limit may be unreachable, or the multiplier step too large.",
+                          stacklevel=2)
 
     def _parameters(self):
         yield from self.update.parameters()
