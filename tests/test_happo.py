@@ -197,3 +197,17 @@ def test_keys_and_bad_input():
         HAPPOLoss(actor, clip_epsilon=-0.1)
     with pytest.raises(ValueError, match="cost_surrogate_type"):
         HAPPOLoss(actor, cost_surrogate_type="joint")
+
+
+def test_multiplier_step_bound_limits_both_directions():
+    from torchrl_collab.objectives import LagrangeMultiplier
+
+    m = LagrangeMultiplier(init=1.0, lr=10.0, max_step=0.05, max_value=2.0)
+    assert m.update(torch.tensor(4.0)).item() == pytest.approx(1.05)  # 40 -> 0.05
+    assert m.update(torch.tensor(-4.0)).item() == pytest.approx(1.0)  # -40 -> -0.05
+    assert m.update(torch.tensor(0.002)).item() == pytest.approx(1.02)  # small steps are exact
+    for _ in range(100):
+        m.update(torch.tensor(1.0))
+    assert m.value.item() == pytest.approx(2.0)  # the cap still holds
+    with pytest.raises(ValueError, match="multiplier_max_step"):
+        LagrangeMultiplier(max_step=-1.0)

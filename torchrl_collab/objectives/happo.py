@@ -106,6 +106,8 @@ class HAPPOLoss(ClipPPOLoss):
         multiplier_init (float): initial ``lambda_i``. Defaults to ``0.0``.
         multiplier_lr (float): dual step ``alpha``. Defaults to ``1.0``.
         multiplier_max (float, optional): cap on ``lambda_i``. Defaults to ``None``.
+        multiplier_max_step (float, optional): bound on each multiplier step, see
+            :class:`LagrangeMultiplier`. Defaults to ``None``.
         rescale_advantage (bool): divide the hybrid advantage by
             ``1 + lambda_i``. Defaults to ``True``.
         cost_surrogate_type (str): ``"marginal"`` (default) or ``"weighted"``,
@@ -184,6 +186,7 @@ class HAPPOLoss(ClipPPOLoss):
         multiplier_init: float = 0.0,
         multiplier_lr: float = 1.0,
         multiplier_max: float | None = None,
+        multiplier_max_step: float | None = None,
         rescale_advantage: bool = True,
         cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
         extra_costs: Sequence[str] = (),
@@ -216,7 +219,8 @@ class HAPPOLoss(ClipPPOLoss):
         self.rescale_advantage = rescale_advantage
         self.cost_surrogate_type = cost_surrogate_type
         self.multiplier = LagrangeMultiplier(
-            init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max
+            init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max,
+            max_step=multiplier_max_step,
         )
         self.register_buffer("budget", torch.zeros(()))
         self.extra_costs = check_extra_cost_names(extra_costs, argument="extra_costs")
@@ -225,7 +229,8 @@ class HAPPOLoss(ClipPPOLoss):
         self.extra_multipliers = nn.ModuleDict(
             {
                 name: LagrangeMultiplier(
-                    init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max
+                    init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max,
+                    max_step=multiplier_max_step,
                 )
                 for name in self.extra_costs
             }

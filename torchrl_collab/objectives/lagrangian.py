@@ -173,6 +173,13 @@ class LagrangeMultiplier(nn.Module):
             iteration for a gap of 10 discounted cost units at gamma 0.99).
         max_value (float, optional): optional cap against wind-up while the
             constraint is infeasible. Defaults to ``None`` (no cap).
+        max_step (float, optional): bound on ``|lr * residual|`` per update.
+            The residual spans orders of magnitude over a run (the team's cost
+            starts far above its limit and ends near it), so one ``lr`` is either
+            too large early (lambda leaps before the reward is learned) or too
+            small late (lambda no longer moves). Bounding the step lets a large
+            ``lr`` act late without the early leap. Defaults to ``None`` (the
+            paper's unbounded step).
 
     Example:
         >>> m = LagrangeMultiplier(init=0.5, lr=1.0)
@@ -180,13 +187,18 @@ class LagrangeMultiplier(nn.Module):
         0.75
         >>> m.update(torch.tensor(-2.0)).item()  # projected onto lambda >= 0
         0.0
+        >>> LagrangeMultiplier(lr=10.0, max_step=0.05).update(torch.tensor(3.0)).item()
+        0.05000000074505806
     """
 
-    def __init__(self, *, init: float = 0.0, lr: float = 1.0, max_value: float | None = None):
+    def __init__(self, *, init: float = 0.0, lr: float = 1.0, max_value: float | None = None,
+                 max_step: float | None = None):
         super().__init__()
         check_positive("multiplier_init", init, allow_zero=True)
         check_positive("multiplier_lr", lr, allow_zero=True)
         check_positive("multiplier_max", max_value, allow_none=True)
+        check_positive("multiplier_max_step", max_step, allow_none=True)
+        self.max_step = None if max_step is None else float(max_step)
         if max_value is not None and init > max_value:
             raise ValueError(f"multiplier_init ({init}) must be <= multiplier_max ({max_value}).")
         self.lr = float(lr)
@@ -197,5 +209,8 @@ class LagrangeMultiplier(nn.Module):
     def update(self, residual: torch.Tensor) -> torch.Tensor:
         residual = torch.as_tensor(residual, dtype=self.value.dtype, device=self.value.device)
         if torch.isfinite(residual):
-            self.value.add_(self.lr * residual).clamp_(min=0.0, max=self.max_value)
+            step = self.lr * residual
+            if self.max_step is not None:
+                step = step.clamp(-self.max_step, self.max_step)
+            self.value.add_(step).clamp_(min=0.0, max=self.max_value)
         return self.value.clone()

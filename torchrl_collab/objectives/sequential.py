@@ -530,7 +530,7 @@ class SequentialHAPPOUpdate(SequentialUpdate):
         num_minibatches (int): defaults to ``1``.
         clip_epsilon (float): defaults to ``0.2``.
         entropy_coeff (float): defaults to ``0.01``.
-        multiplier_init, multiplier_lr, multiplier_max, rescale_advantage,
+        multiplier_init, multiplier_lr, multiplier_max, multiplier_max_step, rescale_advantage,
         normalize_advantage: see :class:`HAPPOLoss`.
         critic_lr, critic_epochs (default ``num_epochs``), critic_minibatches
         (default ``num_minibatches``), and the rest: see
@@ -604,6 +604,7 @@ class SequentialHAPPOUpdate(SequentialUpdate):
         multiplier_init: float = 0.0,
         multiplier_lr: float = 1.0,
         multiplier_max: float | None = None,
+        multiplier_max_step: float | None = None,
         rescale_advantage: bool = True,
         critic_epochs: int | None = None,
         critic_minibatches: int | None = None,
@@ -648,6 +649,7 @@ class SequentialHAPPOUpdate(SequentialUpdate):
                 multiplier_init=multiplier_init,
                 multiplier_lr=multiplier_lr,
                 multiplier_max=multiplier_max,
+                multiplier_max_step=multiplier_max_step,
                 rescale_advantage=rescale_advantage,
                 cost_surrogate_type=cost_surrogate_type,
                 extra_costs=tuple(self.extra_cost_critics) if lagrangian else (),

@@ -62,6 +62,7 @@ def build_policy_and_update(config: TrainConfig, env):
         policy, reward_critic, cost_critic, lagrangian=constrained, lr=config.actor_lr,
         critic_lr=config.critic_lr, multiplier_init=config.lagrangian_init,
         multiplier_lr=config.lagrangian_lr, multiplier_max=config.lagrangian_max,
+        multiplier_max_step=config.lagrangian_max_step or None,
         budget_horizon=config.budget_horizon, **common)
     return policy, update
 

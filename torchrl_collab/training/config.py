@@ -55,6 +55,8 @@ class TrainConfig:
     lagrangian_lr: float = field(default=0.05, metadata={"help": "alpha of the lambda update"})
     lagrangian_init: float = 0.0
     lagrangian_max: float = field(default=100.0, metadata={"help": "cap of each lambda"})
+    lagrangian_max_step: float = field(default=0.0, metadata={
+        "help": "bound on each lambda step (0: unbounded, the paper's update)"})
     budget_horizon: str = field(default="episode", metadata={
         "help": "per-step conversion of budgets: 'episode' (mean episode length) or "
                 "'discounted' (1/(1-gamma))"})
@@ -96,7 +98,7 @@ class TrainConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"--{_flag(name)} must be > 0, got {getattr(self, name)}")
         non_negative = ("entropy_coeff", "reward_weight", "cost_weight", "lagrangian_lr",
-                        "lagrangian_init", "cost_penalty", "num_threads")
+                        "lagrangian_init", "lagrangian_max_step", "cost_penalty", "num_threads")
         for name in non_negative:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"--{_flag(name)} must be >= 0, got {getattr(self, name)}")
