@@ -26,13 +26,20 @@ class TrainConfig:
 
     Units: ``cost_limit`` (the paper's ``u``) is in the units of the cost
     estimate ``J_C`` the recipes use: the mean *undiscounted* episode cost of
-    the last iteration's finished episodes, so with the paper's weights a
-    limit of 5 allows one collision point touching for one step per episode.
+    the last iteration's finished episodes, so with the paper's weights (5 per
+    touching collision point per step) the default limit of 0.5 allows one
+    point-step of contact in ten episodes.
+
+    The defaults are the ones that solve the gate on a 2-core CPU (see the
+    README's results). They depart from the paper's update in one place: each
+    multiplier step is bounded (``lagrangian_max_step``), so a large ``alpha``
+    keeps pressing on a small late violation without an early spike of lambda
+    that freezes learning.
     """
 
     method: str = field(default="safe_happo", metadata={"cli": False})
     scene: str = field(default="gate", metadata={"help": f"one of {SCENE_NAMES}"})
-    total_frames: int = field(default=6_000_000, metadata={"help": "env steps in all"})
+    total_frames: int = field(default=8_100_000, metadata={"help": "env steps in all"})
     num_envs: int = field(default=300, metadata={"help": "parallel envs (300 in the paper)"})
     rollout_steps: int = field(default=100, metadata={"help": "steps per env per iteration"})
     seed: int = 0
@@ -46,28 +53,28 @@ class TrainConfig:
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
     # the constraint and its allocation
-    cost_limit: float = field(default=5.0, metadata={"help": "u: limit of the episode cost J_C"})
+    cost_limit: float = field(default=0.5, metadata={"help": "u: limit of the episode cost J_C"})
     allocator_window: int = field(default=10, metadata={"help": "W: GP sliding window"})
     acquisition: str = field(default="log_ei", metadata={"help": f"one of {ACQUISITIONS}"})
     min_share: float = field(default=0.1, metadata={"help": "smallest budget share of an agent"})
     reward_weight: float = field(default=1.0, metadata={"help": "w1 of F = w1 J_R - w2 J_C"})
     cost_weight: float = field(default=1.0, metadata={"help": "w2 of F = w1 J_R - w2 J_C"})
-    lagrangian_lr: float = field(default=0.05, metadata={"help": "alpha of the lambda update"})
+    lagrangian_lr: float = field(default=3.0, metadata={"help": "alpha of the lambda update"})
     lagrangian_init: float = 0.0
     lagrangian_max: float = field(default=100.0, metadata={"help": "cap of each lambda"})
-    lagrangian_max_step: float = field(default=0.0, metadata={
+    lagrangian_max_step: float = field(default=0.05, metadata={
         "help": "bound on each lambda step (0: unbounded, the paper's update)"})
     budget_horizon: str = field(default="episode", metadata={
         "help": "per-step conversion of budgets: 'episode' (mean episode length) or "
                 "'discounted' (1/(1-gamma))"})
-    cost_penalty: float = field(default=0.2, metadata={
+    cost_penalty: float = field(default=1.0, metadata={
         "help": "coefficient of the cost folded into the reward (happo, mappo)"})
 
     # optimisation (HARL's defaults where they exist)
     actor_lr: float = 5e-4
     critic_lr: float = 5e-4
     epochs: int = 5
-    minibatches: int = 2
+    minibatches: int = 4
     clip_epsilon: float = 0.2
     entropy_coeff: float = 0.01
     gamma: float = 0.99
