@@ -99,11 +99,13 @@ def mean_kl(old_actor, new_actor, batch, agent):
         return kl_divergence(old_actor.get_dist(view), new_actor.get_dist(view)).mean().item()
 
 
-def test_macpo_step_respects_its_kl_bound():
+@pytest.mark.parametrize("fisher_fraction", [1.0, 0.25])
+def test_macpo_step_respects_its_kl_bound(fisher_fraction):
     policy, rc, cc, batch = agents_and_batch()
     olds = [copy.deepcopy(a) for a in policy.actors]
     target_kl = 0.005
-    update = MACPOUpdate(policy, rc, cc, target_kl=target_kl, seed=0)
+    update = MACPOUpdate(policy, rc, cc, target_kl=target_kl, seed=0,
+                         fisher_fraction=fisher_fraction)
     diag = update(batch, budgets=torch.tensor([5.0, 5.0]))  # generous budgets: feasible
     agents = diag["agents"]
     assert agents["accepted"].tolist() == [1.0, 1.0]
@@ -149,3 +151,27 @@ def test_macpo_leaves_the_other_agents_untouched_and_needs_budgets():
         MACPOUpdate(policy, rc, cc, target_kl=0.0)
     with pytest.raises(ValueError, match="cost_critic"):
         MACPOUpdate(policy, rc, None)
+
+
+def test_subsampled_fisher_is_a_strided_estimate_of_the_full_one():
+    policy, rc, cc, batch = agents_and_batch()
+    actor = policy.actors[0]
+    data = AgentView("agents", 0).select(batch, "observation").reshape(-1)
+    params = [p for p in actor.parameters() if p.requires_grad]
+    v = torch.randn(sum(p.numel() for p in params))
+
+    def fvp(update, sample):
+        kl = update._fisher_kl(actor, sample, None)
+        grad = torch.nn.utils.parameters_to_vector(
+            torch.autograd.grad(kl, params, create_graph=True))
+        return torch.nn.utils.parameters_to_vector(torch.autograd.grad(grad @ v, params))
+
+    full = MACPOUpdate(policy, rc, cc, fisher_fraction=1.0)
+    quarter = MACPOUpdate(policy, rc, cc, fisher_fraction=0.25)
+    assert quarter.fisher_stride == 4 and full.fisher_stride == 1
+    # the subsampled product is the full-batch formula on every 4th sample ...
+    torch.testing.assert_close(fvp(quarter, data[::4]), fvp(full, data[::4]))
+    # ... and, Fisher being positive semi-definite, both give v' F v >= 0
+    assert float(v @ fvp(full, data)) >= 0 and float(v @ fvp(quarter, data[::4])) >= 0
+    with pytest.raises(ValueError, match="fisher_fraction must be in"):
+        MACPOUpdate(policy, rc, cc, fisher_fraction=0.0)

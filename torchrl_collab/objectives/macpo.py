@@ -138,7 +138,12 @@ class MACPOUpdate(SequentialUpdate):
     (:func:`cpo_direction`), then a backtracking line search that accepts a
     step only if the KL is within ``target_kl``, the surrogate improves (in
     the feasible cases) and the cost surrogate rises by at most the slack
-    ``max(-c, 0)``; otherwise the agent is left unchanged. The constraint
+    ``max(-c, 0)``; otherwise the agent is left unchanged. The Fisher-vector
+    products of the conjugate gradient use every ``1 / fisher_fraction``-th
+    sample (as OpenAI Baselines' TRPO does): CG only needs the curvature
+    approximately, and the twenty products on the full batch dominate the
+    update's time. The line search still measures the KL on the whole batch,
+    so the trust region holds exactly. The constraint
     value is ``c = L_C(pi_old) - (1 - gamma) c_i`` with ``c_i`` the agent's
     budget (discounted-episode units, see
     :mod:`torchrl_collab.objectives.lagrangian`), so the paper's baseline
@@ -156,6 +161,9 @@ class MACPOUpdate(SequentialUpdate):
         cg_damping (float): defaults to ``0.1``.
         backtrack_coeff (float): step shrink factor. Defaults to ``0.8``.
         max_backtracks (int): defaults to ``10``.
+        fisher_fraction (float): share of the batch, in ``(0, 1]``, that the
+            Fisher-vector products use (a strided subsample). Defaults to
+            ``0.2``; ``1.0`` uses the whole batch, as the reference code does.
         **kwargs: :class:`SequentialUpdate`'s options.
 
     Diagnostics per agent: ``accepted``, ``optim_case``, ``step_fraction``,
@@ -177,6 +185,7 @@ class MACPOUpdate(SequentialUpdate):
         cg_damping: float = 0.1,
         backtrack_coeff: float = 0.8,
         max_backtracks: int = 10,
+        fisher_fraction: float = 0.2,
         **kwargs,
     ):
         if cost_critic is None:
@@ -194,12 +203,15 @@ class MACPOUpdate(SequentialUpdate):
         if not 0.0 < backtrack_coeff < 1.0:
             raise ValueError(f"backtrack_coeff must be in (0, 1), got {backtrack_coeff!r}.")
         check_int("max_backtracks", max_backtracks)
+        if not 0.0 < fisher_fraction <= 1.0:
+            raise ValueError(f"fisher_fraction must be in (0, 1], got {fisher_fraction!r}.")
         super().__init__(policy, reward_critic, cost_critic, **kwargs)
         self.target_kl = float(target_kl)
         self.cg_iters = cg_iters
         self.cg_damping = float(cg_damping)
         self.backtrack_coeff = float(backtrack_coeff)
         self.max_backtracks = max_backtracks
+        self.fisher_stride = max(1, round(1.0 / fisher_fraction))
 
     def _surrogates(self, agent, data, old_dist, old_log_prob, advantage, mask):
         actor = self.policy.actors[agent]
@@ -217,6 +229,13 @@ class MACPOUpdate(SequentialUpdate):
         )
         kl = masked_mean(kl_divergence(old_dist, dist).unsqueeze(-1), mask)
         return reward_surrogate, cost, kl
+
+    def _fisher_kl(self, actor, sample, mask):
+        """KL(pi_old || pi) on a subsample, for the Fisher-vector products (zero at theta_old)."""
+        sample_mask = None if mask is None else mask[:: self.fisher_stride]
+        with torch.no_grad():
+            old = actor.get_dist(sample)
+        return masked_mean(kl_divergence(old, actor.get_dist(sample)).unsqueeze(-1), sample_mask)
 
     def _update_agent(self, agent, data, budget):
         actor = self.policy.actors[agent]
@@ -245,6 +264,8 @@ class MACPOUpdate(SequentialUpdate):
         )
         g = parameters_to_vector(torch.autograd.grad(reward_s, params, retain_graph=True))
         b = parameters_to_vector(torch.autograd.grad(cost_s, params, retain_graph=True))
+        if self.fisher_stride > 1 and data.shape[0] >= 2 * self.fisher_stride:
+            kl = self._fisher_kl(actor, data[:: self.fisher_stride], mask)
         kl_grad = parameters_to_vector(torch.autograd.grad(kl, params, create_graph=True))
 
         def fisher_vector(v):
