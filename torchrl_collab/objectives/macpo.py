@@ -144,9 +144,10 @@ class MACPOUpdate(SequentialUpdate):
     approximately, and the twenty products on the full batch dominate the
     update's time. The line search still measures the KL on the whole batch,
     so the trust region holds exactly. The constraint
-    value is ``c = L_C(pi_old) - (1 - gamma) c_i`` with ``c_i`` the agent's
-    budget (discounted-episode units, see
-    :mod:`torchrl_collab.objectives.lagrangian`), so the paper's baseline
+    value is ``c = L_C(pi_old) - c_i / H`` with ``c_i`` the agent's budget in
+    episode-cost units and ``H`` the effective horizon (the per-step budget of
+    :func:`~torchrl_collab.objectives.lagrangian.episode_to_step_budget`, as
+    for HAPPO's multipliers), so the paper's baseline
     "MACPO with constraint allocation" takes its budgets from any
     allocator. The loop, estimator, factor and critics are
     :class:`SequentialUpdate`'s.
