@@ -1,5 +1,11 @@
 """Env-steps/s of ``make_env("gate")`` beside raw ``mujoco.batch.Batch`` on the same model.
 
+``--robot go2`` measures the legged team the same way: the env runs the trot controller
+(one torch evaluation of every leg every 10 ms, in chunks of ``mujoco.batch`` steps), the
+raw loop steps the same model and substeps in one call per env step with the joint
+targets held, so the ratio is what the controller's Python and the env cost on top of
+the physics.
+
 Both loops step the very same compiled model (``env.mj_model``) with the same
 ``frame_skip``, number of simulations and threads, with random actions; the
 env loop also runs TorchRL's plumbing, the paper's four terms and the episode
@@ -12,6 +18,7 @@ Usage::
 
     python benchmarks/env_throughput.py                 # 1, 30, 300, 3000 envs
     python benchmarks/env_throughput.py --sizes 300 --rounds 10 --threads 2
+    python benchmarks/env_throughput.py --robot go2 --sizes 300 --rounds 5
 
 VMAS ``joint_passage`` reference (measured on this project's 2-core machine
 with 2 threads): about 2.5k env-steps/s at 300 envs and 7.0k at 3000.
@@ -30,14 +37,15 @@ import time
 VMAS_REFERENCE = {300: 2500.0, 3000: 7000.0}
 
 
-def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str) -> dict:
+def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str,
+            robot: str = "planar") -> dict:
     import numpy as np
     import torch
 
     from torchrl_collab.envs import make_env
 
     torch.set_num_threads(1)
-    env = make_env(scene, num_envs=num_envs, seed=0, num_threads=threads)
+    env = make_env(scene, num_envs=num_envs, seed=0, num_threads=threads, robot=robot)
     base = env.base_env
     import mujoco.batch
 
@@ -51,10 +59,15 @@ def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str) ->
     low, high = np.tile(low, base.n_agents), np.tile(high, base.n_agents)
     spec = env.full_action_spec["agents", "action"]
 
+    legged = robot != "planar"
+    if legged:
+        ctrl[:] = base.batch.bind("ctrl")  # the stance targets, held
+
     def raw_round() -> float:
         start = time.perf_counter()
         for _ in range(steps):
-            ctrl[:] = rng.uniform(low, high, size=ctrl.shape)
+            if not legged:
+                ctrl[:] = rng.uniform(low, high, size=ctrl.shape)
             raw.step(nstep=base.frame_skip)
         return steps * num_envs / (time.perf_counter() - start)
 
@@ -73,7 +86,7 @@ def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str) ->
         env_rates.append(env_round())
     raw_rate, env_rate = statistics.median(raw_rates), statistics.median(env_rates)
     return {
-        "num_envs": num_envs, "threads": threads, "frame_skip": base.frame_skip,
+        "num_envs": num_envs, "threads": threads, "frame_skip": base.frame_skip, "robot": robot,
         "raw_steps_per_s": raw_rate, "env_steps_per_s": env_rate, "ratio": env_rate / raw_rate,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -87,25 +100,29 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None,
                         help="steps per round (default: about 60k env-steps per round)")
     parser.add_argument("--scene", default="gate")
+    parser.add_argument("--robot", default="planar", choices=["planar", "go2"])
     parser.add_argument("--json", default=None, help="also write the results to this file")
     parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
     if args.single:  # child process: one size, result as JSON on stdout
         steps = args.steps or max(20, min(400, 60_000 // args.sizes[0]))
-        print(json.dumps(measure(args.sizes[0], args.threads, args.rounds, steps, args.scene)))
+        steps = steps if args.robot == "planar" or args.steps else max(5, steps // 10)
+        print(json.dumps(measure(args.sizes[0], args.threads, args.rounds, steps, args.scene,
+                                 args.robot)))
         return
 
     results = []
     for size in args.sizes:
         cmd = [sys.executable, __file__, "--single", "--sizes", str(size), "--threads",
-               str(args.threads), "--rounds", str(args.rounds), "--scene", args.scene]
+               str(args.threads), "--rounds", str(args.rounds), "--scene", args.scene,
+               "--robot", args.robot]
         if args.steps:
             cmd += ["--steps", str(args.steps)]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
 
-    print(f"scene={args.scene} threads={args.threads} frame_skip={results[0]['frame_skip']} "
+    print(f"robot={args.robot} scene={args.scene} threads={args.threads} frame_skip={results[0]['frame_skip']} "
           f"rounds={args.rounds} (medians)")
     print(f"{'envs':>6} {'raw MuJoCo/s':>13} {'make_env/s':>11} {'ratio':>6} "
           f"{'x VMAS':>7} {'peak RSS MiB':>13}")

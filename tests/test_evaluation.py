@@ -59,8 +59,9 @@ def test_row_json_has_the_table_keys(tmp_path):
     result.save(path)
     row = json.loads(path.read_text())
     assert set(row) == {"collision_rate", "arrival_rate", "straightness", "time_s", "trials",
-                        "scene", "reached_rate"}
+                        "scene", "reached_rate", "fell_rate", "robot"}
     assert row["trials"] == 3 and row["scene"] == "gate" and row["time_s"] == pytest.approx(35.0)
+    assert row["robot"] == "planar" and row["fell_rate"] == 0.0
 
 
 def test_bad_trials():

@@ -114,3 +114,42 @@ def test_kill_and_resume_loses_at_most_one_iteration(tmp_path):
     assert after == list(range(1, 11))  # 1000 frames / 100 per iteration, none repeated
     assert after[:len(done_before)] == done_before
     assert json.loads((run / "summary.json").read_text())["frames"] == 1000
+
+
+def test_planar_checkpoint_transfers_to_the_legged_team(tmp_path, capsys):
+    """Sim-to-sim: evaluate a planar-trained policy on the Go2 team, and start a legged
+    run from it (the fine-tuning recipe, up to its first iteration)."""
+    from torchrl_collab.training import Trainer, TrainConfig, build_env, build_policy_and_update
+
+    planar = tmp_path / "planar"
+    _load("gate_safe_happo").main(TINY + ["--run-dir", str(planar), "--total-frames", "100"])
+    capsys.readouterr()
+    out = tmp_path / "on_go2.json"
+    _load("evaluate").main(["--checkpoint", str(planar / "checkpoint.pt"), "--trials", "2",
+                            "--robot", "go2", "--json", str(out)])
+    row = json.loads(out.read_text())
+    assert row["robot"] == "go2" and row["trials"] == 2 and "fell_rate" in row
+    assert "fell %" in capsys.readouterr().out
+
+    config = TrainConfig(num_envs=2, hidden=(16, 16), robot="go2", logger="none",
+                         run_dir=str(tmp_path / "tuned"), progress=False,
+                         init_from=str(planar / "checkpoint.pt"))
+    env = build_env(config)
+    assert env.base_env.robot == "go2"
+    policy, update = build_policy_and_update(config, env)
+    Trainer(config, env, policy, update)
+    saved = torch.load(planar / "checkpoint.pt", weights_only=False)["state"]["update"]
+    for key, value in update.state_dict().items():
+        assert torch.equal(value, saved[key]), key
+
+
+def test_init_from_rejects_a_missing_or_foreign_checkpoint(tmp_path):
+    recipe = _load("gate_safe_happo")
+    with pytest.raises(FileNotFoundError, match="--init-from"):
+        recipe.main(TINY + ["--run-dir", str(tmp_path / "a"), "--init-from",
+                            str(tmp_path / "none.pt")])
+    happo = tmp_path / "happo"
+    _load("gate_happo").main(TINY + ["--run-dir", str(happo), "--total-frames", "100"])
+    with pytest.raises(ValueError, match="is a 'happo' run"):
+        recipe.main(TINY + ["--run-dir", str(tmp_path / "b"), "--init-from",
+                            str(happo / "checkpoint.pt")])

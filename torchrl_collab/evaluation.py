@@ -14,6 +14,8 @@ action (its mean). Definitions, following Section V-C of the paper:
   (``nan`` when none succeeded, printed as ``-`` as in the paper).
 - ``time_s``: seconds to reach the destination, the full horizon (35 s) for a
   trial that does not reach it, averaged over all trials.
+- ``fell_rate`` (legged teams): % of trials that ended because a robot fell; such
+  a trial does not arrive.
 """
 
 from __future__ import annotations
@@ -55,20 +57,31 @@ class EvaluationResult:
     payload_paths: torch.Tensor = field(repr=False)
     robot_paths: torch.Tensor = field(repr=False)
     obstacle_layout: torch.Tensor | None = field(default=None, repr=False)
+    fell_rate: float = 0.0
+    robot: str = "planar"
 
     def row(self) -> dict:
         """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
-        ``trials``, ``scene`` (and ``reached_rate``: arrivals, collided or not)."""
+        ``trials``, ``scene``, ``robot``, ``fell_rate`` (and ``reached_rate``: arrivals,
+        collided or not)."""
         keys = ("collision_rate", "arrival_rate", "straightness", "time_s", "reached_rate",
-                "trials", "scene")
+                "fell_rate", "trials", "scene", "robot")
         return {k: (None if isinstance(v, float) and math.isnan(v) else v)
                 for k, v in asdict(self).items() if k in keys}
 
     def markdown(self, method: str = "") -> str:
-        """One Table II row: ``| method | collision % | arrival % | straightness | time s |``."""
+        """One Table II row: ``| method | collision % | arrival % | straightness | time s |``,
+        with a ``fell %`` column before the time on a legged team."""
         straight = "-" if math.isnan(self.straightness) else f"{self.straightness:.2f}"
+        fell = "" if self.robot == "planar" else f" {self.fell_rate:.1f} |"
         return (f"| {method} | {self.collision_rate:.1f} | {self.arrival_rate:.1f} | "
-                f"{straight} | {self.time_s:.1f} |")
+                f"{straight} |{fell} {self.time_s:.1f} |")
+
+    def header(self) -> str:
+        """The markdown header and rule that :meth:`markdown` rows go under."""
+        fell = "" if self.robot == "planar" else " fell % |"
+        columns = f"| method | collision % | arrival % | straightness |{fell} time s |"
+        return columns + "\n" + "|---" * (columns.count("|") - 1) + "|"
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.row(), indent=2) + "\n")
@@ -80,6 +93,7 @@ def evaluate(
     scene: str = "gate",
     trials: int = 30,
     seed: int = 0,
+    robot: str = "planar",
     env_kwargs: dict | None = None,
 ) -> EvaluationResult:
     """Run ``trials`` episodes of ``policy`` (deterministic) and compute the Table II row.
@@ -93,6 +107,8 @@ def evaluate(
         trials: number of trials (>= 1).
         seed: seed of the initial positions (and layouts); use seeds that
             training never used.
+        robot: the team to evaluate on (``"planar"`` or ``"go2"``); a policy
+            trained on one can be evaluated on the other (sim-to-sim).
         env_kwargs: extra arguments of :func:`~torchrl_collab.envs.make_env`
             (for instance ``team``), which must match what the policy was
             trained on.
@@ -108,7 +124,7 @@ def evaluate(
     """
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise ValueError(f"trials must be an integer >= 1, got {trials!r}")
-    env = make_env(scene, num_envs=trials, seed=seed, **(env_kwargs or {}))
+    env = make_env(scene, num_envs=trials, seed=seed, robot=robot, **(env_kwargs or {}))
     base = env.base_env
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
@@ -125,6 +141,7 @@ def evaluate(
     episode = nxt["episode"][ids, first]
     collided = episode["collided"].squeeze(-1)
     reached = episode["arrived"].squeeze(-1)
+    fell = episode["fell"].squeeze(-1)
     success = reached & ~collided
     straightness = episode["straightness"].squeeze(-1)
     time_s = episode["duration_s"].squeeze(-1)
@@ -144,6 +161,7 @@ def evaluate(
         straightness=straightness[success].mean().item() if success.any() else float("nan"),
         time_s=time_s.mean().item(),
         reached_rate=100.0 * reached.float().mean().item(),
+        fell_rate=100.0 * fell.float().mean().item(), robot=robot,
         collided=collided, arrived=success, trial_straightness=straightness, trial_time_s=time_s,
         payload_paths=paths(start_payload, nxt["payload", "position"]),
         robot_paths=paths(start_robots, nxt["agents", "position"]),

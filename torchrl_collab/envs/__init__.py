@@ -2,6 +2,10 @@
 
 from torchrl_collab.envs.controllers import LowLevelController, PlanarVelocityController
 from torchrl_collab.envs.factory import PAPER_WEIGHTS, make_env
+from torchrl_collab.envs.gait import Go2GaitController, JointPDController
+from torchrl_collab.envs.go2 import GO2, Go2Spec
+from torchrl_collab.envs.legged import FALL_HEIGHT, FALL_TILT, LeggedTeamModel
+from torchrl_collab.envs.locomotion_policy import LocomotionPolicyController, ObservationScales
 from torchrl_collab.envs.scenes import (
     SCENES,
     Obstacle,
@@ -13,7 +17,7 @@ from torchrl_collab.envs.scenes import (
     gate_narrow,
     make_scene,
 )
-from torchrl_collab.envs.team import RobotSpec, TeamSpec
+from torchrl_collab.envs.team import PlanarTeamModel, RobotSpec, TeamSpec
 from torchrl_collab.envs.transforms import (
     CollisionCost,
     CostPenalty,
@@ -22,7 +26,7 @@ from torchrl_collab.envs.transforms import (
     MoveForwardReward,
     OpposingCommandCost,
 )
-from torchrl_collab.envs.transport import ROBOT_FEATURES, TransportEnv
+from torchrl_collab.envs.transport import ROBOT_FEATURES, ROBOTS, TransportEnv
 
 __all__ = [
     "CollisionCost",
@@ -33,7 +37,18 @@ __all__ = [
     "OpposingCommandCost",
     "PAPER_WEIGHTS",
     "make_env",
+    "FALL_HEIGHT",
+    "FALL_TILT",
+    "GO2",
+    "Go2GaitController",
+    "Go2Spec",
+    "JointPDController",
+    "LeggedTeamModel",
+    "LocomotionPolicyController",
     "LowLevelController",
+    "ObservationScales",
+    "PlanarTeamModel",
+    "ROBOTS",
     "Obstacle",
     "PlanarVelocityController",
     "ROBOT_FEATURES",

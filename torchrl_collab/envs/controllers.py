@@ -5,9 +5,10 @@ rate) commands. :class:`PlanarVelocityController` is our stand-in: velocity
 actuators on a site at the robot's centre, whose gear axes are the body's x, y
 and yaw axes, so MuJoCo itself tracks *body-frame* commands at every physics
 substep (no per-substep Python). A legged controller implements the same three
-methods: it adds its legs and actuators in :meth:`add_actuators`, and it may run
-its own inner loop in :meth:`advance` (for instance a PD policy every few
-substeps).
+methods: it adds its actuators in :meth:`add_actuators`, and it may run its own
+inner loop in :meth:`advance` (for instance a PD policy every few substeps); see
+:class:`~torchrl_collab.envs.gait.Go2GaitController` and
+:class:`~torchrl_collab.envs.locomotion_policy.LocomotionPolicyController`.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ class LowLevelController:
     """Interface of a velocity-tracking low-level controller.
 
     The env calls :meth:`add_actuators` once per robot while building the
-    model, :meth:`bind` once with the batch, then :meth:`apply` and
-    :meth:`advance` at every control step.
+    model, :meth:`bind` once with the batch, :meth:`reset` for the envs it
+    resets, then :meth:`apply` and :meth:`advance` at every control step.
     """
 
     def add_actuators(self, root, body, *, prefix: str, robot) -> None:
@@ -36,6 +37,9 @@ class LowLevelController:
     def advance(self, batch, nstep: int, *, record: tuple[str, ...], out: dict | None):
         """Advance every simulation by ``nstep`` substeps; returns the recorded fields."""
         return batch.rollout(nstep, record=record, out=out)
+
+    def reset(self, ids: torch.Tensor) -> None:
+        """Clear any inner state of envs ``ids``; the env calls it after placing them."""
 
 
 class PlanarVelocityController(LowLevelController):

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from torchrl_collab.envs._mjcf import mjcf
 
@@ -192,10 +193,13 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
         )
 
 
-def add_collision_sensors(root: mjcf.RootElement, team: TeamSpec) -> list[str]:
+def add_collision_sensors(root: mjcf.RootElement, team: TeamSpec,
+                          obstacle_body: str | None = None) -> list[str]:
     """Contact sensors (count of contacts inside each collision-point site); returns their names.
 
-    The robots' points come first (robot-major, 4 each), then the payload's.
+    The robots' points come first (robot-major, 4 each), then the payload's. With
+    ``obstacle_body``, a sensor only matches contacts with that body's geoms (the
+    legged team's feet touch a floor that must not count).
     """
     names = []
     for i in range(team.n_robots):
@@ -203,19 +207,22 @@ def add_collision_sensors(root: mjcf.RootElement, team: TeamSpec) -> list[str]:
             names.append(f"robot{i}_point{q}")
     names.extend(f"payload_point{k}" for k in range(len(_payload_segments(team.anchors()))))
     for name in names:
+        match = {} if obstacle_body is None else {"body2": obstacle_body}
         root.sensor.add("contact", name=f"{name}_contact", site=name, data="found",
-                        reduce="mindist", num=1)
+                        reduce="mindist", num=1, **match)
     return names
 
 
-def add_range_sensors(root: mjcf.RootElement, team: TeamSpec, num_rays: int, cutoff: float):
-    """``num_rays`` horizontal range finders per robot, evenly spread in its body frame."""
+def add_range_sensors(root: mjcf.RootElement, team: TeamSpec, num_rays: int, cutoff: float,
+                      height: float = RANGE_HEIGHT - ROBOT_HEIGHT):
+    """``num_rays`` horizontal range finders per robot, evenly spread in its body frame,
+    ``height`` above the body's origin."""
     for i in range(team.n_robots):
         body = root.find("body", f"robot{i}")
         for r in range(num_rays):
             heading = 2 * math.pi * r / num_rays
             # A range finder looks along its site's +z axis: point it horizontally.
-            body.add("site", name=f"robot{i}_ray{r}", pos=[0, 0, RANGE_HEIGHT - ROBOT_HEIGHT],
+            body.add("site", name=f"robot{i}_ray{r}", pos=[0, 0, height],
                      zaxis=[math.cos(heading), math.sin(heading), 0], size=[0.01],
                      rgba=[0, 1, 0, 0.2])
             root.sensor.add("rangefinder", name=f"robot{i}_ray{r}", site=f"robot{i}_ray{r}",
@@ -229,3 +236,64 @@ def _payload_segments(anchors: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]
     if n == 2:
         return [(anchors[0], anchors[1])]
     return [(anchors[k], anchors[(k + 1) % n]) for k in range(n)]
+
+
+class PlanarTeamModel:
+    """Builds the planar team (:func:`add_team`) and reads and places it in a batch.
+
+    ``qpos`` holds world coordinates directly (slide x, slide y, hinge yaw per body),
+    so reading is indexing. The counterpart for legged robots is
+    :class:`~torchrl_collab.envs.legged.LeggedTeamModel`; the env only uses the
+    methods both share.
+    """
+
+    name = "planar"
+    gravity = False
+    default_timestep = 0.0175
+    #: range-finder rays, in the robot body's frame: above the robots, under the payload
+    range_height = RANGE_HEIGHT - ROBOT_HEIGHT
+    #: contact sensors match any contact in their sites (only obstacles can touch the team)
+    obstacle_body = None
+
+    def __init__(self, team: TeamSpec):
+        self.team = team
+
+    def build(self, root, controller) -> None:
+        add_team(root, self.team, controller)
+
+    def bind(self, model) -> None:
+        n = self.team.n_robots
+
+        def qadr(name):
+            return int(model.joint(name).qposadr[0])
+
+        def vadr(name):
+            return int(model.joint(name).dofadr[0])
+
+        self.xy_q = torch.tensor(
+            [[qadr(f"robot{i}_x"), qadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
+        self.yaw_q = torch.tensor([qadr(f"robot{i}_yaw") for i in range(n)])
+        self.xy_v = torch.tensor(
+            [[vadr(f"robot{i}_x"), vadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
+        self.yaw_v = torch.tensor([vadr(f"robot{i}_yaw") for i in range(n)])
+        self.payload_q = torch.tensor([qadr("payload_x"), qadr("payload_y"), qadr("payload_yaw")])
+
+    def read(self, qpos: torch.Tensor, qvel: torch.Tensor):
+        """Planar position ``[B, n, 2]``, yaw ``[B, n, 1]``, velocity ``[B, n, 2]``, yaw
+        rate ``[B, n, 1]`` of the robots and the payload's ``(x, y, yaw)`` ``[B, 3]``."""
+        B, n = qpos.shape[0], self.team.n_robots
+        return (qpos[:, self.xy_q].view(B, n, 2), qpos[:, self.yaw_q].unsqueeze(-1),
+                qvel[:, self.xy_v].view(B, n, 2), qvel[:, self.yaw_v].unsqueeze(-1),
+                qpos[:, self.payload_q])
+
+    def fallen(self, qpos: torch.Tensor) -> torch.Tensor:
+        """Planar bases never fall: ``[B, n]`` of False."""
+        return torch.zeros(qpos.shape[0], self.team.n_robots, dtype=torch.bool)
+
+    def place(self, qpos: torch.Tensor, rows: torch.Tensor, robots: torch.Tensor,
+              robot_yaw: torch.Tensor, centre: torch.Tensor, heading: torch.Tensor) -> None:
+        """Write the robots' and the payload's poses into rows ``rows`` of ``qpos``."""
+        k = robots.shape[0]
+        qpos[rows, self.xy_q] = robots.reshape(k, -1)
+        qpos[rows, self.yaw_q] = robot_yaw
+        qpos[rows, self.payload_q] = torch.cat([centre, heading[:, None]], -1)

@@ -296,7 +296,8 @@ class EpisodeMetrics(Transform):
 
     Entries (``[*B, 1]``): ``reward`` and ``cost`` (sums of the team signals),
     ``collided`` (any collision point in contact, robots' or payload's),
-    ``arrived`` (the episode terminated), ``straightness`` (payload displacement
+    ``arrived`` (the episode terminated and no robot fell), ``fell`` (a robot
+    fell: the env's ``("agents", "fell")``, if it has one), ``straightness`` (payload displacement
     along the start-to-destination direction / payload path length; 0 before
     the payload moves), ``duration_s`` (seconds elapsed; at the end of an
     episode that did not arrive, the full horizon ``max_steps * control_dt``, as
@@ -321,14 +322,15 @@ class EpisodeMetrics(Transform):
     """
 
     FLOAT_KEYS = ("reward", "cost", "straightness", "duration_s", "path_length")
-    BOOL_KEYS = ("collided", "arrived", "physics_failure")
+    BOOL_KEYS = ("collided", "arrived", "fell", "physics_failure")
 
     def __init__(self, *, control_dt: float, max_steps: int,
                  position_key: NestedKey = ("payload", "position"),
                  destination_key: NestedKey = "destination",
                  collision_keys: Sequence[NestedKey] = (("agents", "collision"),
                                                         ("payload", "collision")),
-                 reward_key: NestedKey = TEAM_REWARD_KEY, cost_key: NestedKey = TEAM_COST_KEY):
+                 reward_key: NestedKey = TEAM_REWARD_KEY, cost_key: NestedKey = TEAM_COST_KEY,
+                 fell_key: NestedKey = ("agents", "fell")):
         if not control_dt > 0:
             raise ValueError(f"EpisodeMetrics: control_dt must be > 0, got {control_dt}")
         if int(max_steps) != max_steps or max_steps < 1:
@@ -339,6 +341,7 @@ class EpisodeMetrics(Transform):
         self.position_key, self.destination_key = position_key, destination_key
         self.collision_keys = list(collision_keys)
         self.reward_key, self.cost_key = reward_key, cost_key
+        self.fell_key = fell_key
 
     def _fresh(self, position: torch.Tensor) -> dict:
         shape = position.shape[:-1]
@@ -377,7 +380,11 @@ class EpisodeMetrics(Transform):
             dim=-1, keepdim=True).clamp_min(1e-9)
         straightness = torch.where(path_length > 1e-9, along / path_length.clamp_min(1e-9), 0.0)
         length = before["length"] + 1
-        arrived = next_tensordict.get("terminated")
+        fell_now = next_tensordict.get(self.fell_key, None)
+        fell_now = torch.zeros_like(before["fell"]) if fell_now is None \
+            else fell_now.flatten(batch_dims).any(-1, keepdim=True)
+        # a fall also terminates the episode, as a failure
+        arrived = next_tensordict.get("terminated") & ~fell_now
         done = next_tensordict.get("done")
         elapsed = length * self.control_dt
         failure = next_tensordict.get("physics_failure", None)
@@ -386,6 +393,7 @@ class EpisodeMetrics(Transform):
             "cost": before["cost"] + cost,
             "collided": touched,
             "arrived": arrived.clone(),
+            "fell": before["fell"] | fell_now,
             "straightness": straightness,
             # the paper counts a trial that does not arrive as the full horizon
             "duration_s": torch.where(done & ~arrived, self.max_steps * self.control_dt,

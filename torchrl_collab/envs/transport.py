@@ -24,11 +24,14 @@ from torchrl_collab.envs._mjcf import mjcf
 from torchrl_collab.envs.controllers import LowLevelController, PlanarVelocityController
 from torchrl_collab.envs.scenes import TransportScene, make_scene
 from torchrl_collab.envs.team import (
+    PlanarTeamModel,
     TeamSpec,
     add_collision_sensors,
     add_range_sensors,
-    add_team,
 )
+
+#: Robot choices: ``"planar"`` velocity bases, or ``"go2"`` quadrupeds on legs.
+ROBOTS = ("planar", "go2")
 
 #: Features of one robot's observation block, in order (``F = 15 + range_rays``).
 ROBOT_FEATURES = (
@@ -44,7 +47,8 @@ class TransportEnv(EnvBase):
     :class:`~torchrl_collab.envs.controllers.LowLevelController`; the payload
     (a 1.2 m rod for two robots) rides on a rotating platform at each robot's
     centre. The episode ends with *termination* when the payload centre comes
-    within ``arrival_radius`` of the destination, and with *truncation* after
+    within ``arrival_radius`` of the destination or when a robot falls (a
+    failure: no bootstrap), and with *truncation* after
     ``max_steps`` control steps (or after a physics failure, see below).
 
     The env itself emits zero reward and zero cost: the paper's terms are
@@ -71,7 +75,9 @@ class TransportEnv(EnvBase):
       ``("agents", "velocity")`` ``[B, n, 2]``, ``("agents", "yaw")`` ``[B, n, 1]``,
       ``("agents", "collision")`` ``[B, n, 4]`` (1 where a collision point touched
       an obstacle during the step), ``("agents", "linear_command")`` ``[B, n, 2]``
-      (the applied (vx, vy) command rotated into the world frame),
+      (the applied (vx, vy) command rotated into the world frame), ``("agents",
+      "fell")`` ``[B, n, 1]`` (bool: the robot's trunk fell, see
+      :data:`~torchrl_collab.envs.legged.FALL_HEIGHT`; always False on planar bases),
       ``("payload", "position")`` ``[B, 2]``, ``("payload", "yaw")`` ``[B, 1]``,
       ``("payload", "collision")`` ``[B, 1]``, ``"destination"`` ``[B, 2]``,
       ``"step_count"`` ``[B, 1]`` and ``"physics_failure"`` ``[B, 1]``.
@@ -100,11 +106,17 @@ class TransportEnv(EnvBase):
         device: device of the returned tensors (physics runs on the CPU).
         max_steps: control steps before truncation (200 in the paper).
         control_dt: seconds per control step (0.175 s: 200 steps are 35 s).
-        physics_timestep: MuJoCo timestep; ``control_dt`` must be a multiple.
+        physics_timestep: MuJoCo timestep; ``control_dt`` must be a multiple
+            (``None``: the robot's, 0.0175 s planar, 0.005 s for the Go2).
         num_threads: MuJoCo batch threads (``None``: all CPUs).
+        robot: ``"planar"`` (velocity-actuated bases) or ``"go2"`` (Unitree Go2
+            quadrupeds on legs, :mod:`~torchrl_collab.envs.legged`, whose default
+            controller is the trot of :class:`~torchrl_collab.envs.gait.Go2GaitController`).
+            The keys and their meaning are the same for both.
         team: the :class:`~torchrl_collab.envs.team.TeamSpec` (two Go2-sized
             robots and a 1.2 m rod by default).
-        controller: the low-level controller (a :class:`PlanarVelocityController` by default).
+        controller: the low-level controller (by default :class:`PlanarVelocityController`
+            for ``"planar"``, :class:`~torchrl_collab.envs.gait.Go2GaitController` for ``"go2"``).
         arrival_radius: the paper's ``b``, in m.
         range_rays: range finders per robot (``None``: the scene's default).
         range_cutoff: range finders' maximum distance, in m.
@@ -134,8 +146,9 @@ class TransportEnv(EnvBase):
         device: str | torch.device = "cpu",
         max_steps: int = 200,
         control_dt: float = 0.175,
-        physics_timestep: float = 0.0175,
+        physics_timestep: float | None = None,
         num_threads: int | None = None,
+        robot: str = "planar",
         team: TeamSpec | None = None,
         controller: LowLevelController | None = None,
         arrival_radius: float = 0.5,
@@ -146,6 +159,13 @@ class TransportEnv(EnvBase):
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        if robot not in ROBOTS:
+            raise ValueError(f"robot must be one of {list(ROBOTS)}, got {robot!r}")
+        self.team = team if team is not None else TeamSpec()
+        self.team_model = _team_model(robot, self.team)
+        self.robot = robot
+        if physics_timestep is None:
+            physics_timestep = self.team_model.default_timestep
         if not physics_timestep > 0:
             raise ValueError(f"physics_timestep must be > 0, got {physics_timestep}")
         frame_skip = round(control_dt / physics_timestep)
@@ -158,8 +178,7 @@ class TransportEnv(EnvBase):
         if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
             raise ValueError(f"num_threads must be None or an integer >= 1, got {num_threads!r}")
         self.scene = make_scene(scene)
-        self.team = team if team is not None else TeamSpec()
-        self.controller = controller if controller is not None else PlanarVelocityController()
+        self.controller = controller if controller is not None else _default_controller(robot)
         self.range_rays = self.scene.range_rays if range_rays is None else int(range_rays)
         if self.range_rays < 0:
             raise ValueError(f"range_rays must be >= 0, got {range_rays}")
@@ -191,36 +210,28 @@ class TransportEnv(EnvBase):
         root.option.timestep = timestep
         # implicitfast keeps stiff velocity actuators stable at a coarse timestep
         root.option.integrator = "implicitfast"
-        root.option.flag.gravity = "disable"  # planar: nothing moves along z
-        x0, x1, y0, y1 = self.scene.bounds
-        root.worldbody.add("geom", name="floor", type="plane", contype=0, conaffinity=0,
-                           pos=[(x0 + x1) / 2, (y0 + y1) / 2, 0],
-                           size=[(x1 - x0) / 2 + 1, (y1 - y0) / 2 + 1, 0.1],
-                           rgba=[0.92, 0.92, 0.92, 1])
+        if not self.team_model.gravity:
+            root.option.flag.gravity = "disable"  # planar: nothing moves along z
+            x0, x1, y0, y1 = self.scene.bounds
+            root.worldbody.add("geom", name="floor", type="plane", contype=0, conaffinity=0,
+                               pos=[(x0 + x1) / 2, (y0 + y1) / 2, 0],
+                               size=[(x1 - x0) / 2 + 1, (y1 - y0) / 2 + 1, 0.1],
+                               rgba=[0.92, 0.92, 0.92, 1])
         self._movable_names = self.scene.add_to(root)
-        add_team(root, self.team, self.controller)
-        self._point_names = add_collision_sensors(root, self.team)
+        self.team_model.build(root, self.controller)  # a legged team brings its own floor
+        self._point_names = add_collision_sensors(root, self.team,
+                                                  self.team_model.obstacle_body)
         if self.range_rays:
-            add_range_sensors(root, self.team, self.range_rays, self.range_cutoff)
+            add_range_sensors(root, self.team, self.range_rays, self.range_cutoff,
+                              height=self.team_model.range_height)
         return root
 
     def _bind(self):
         model, batch, n = self.mj_model, self.batch, self.n_agents
-
-        def qadr(name):
-            return int(model.joint(name).qposadr[0])
-
-        def vadr(name):
-            return int(model.joint(name).dofadr[0])
-
-        self._robot_xy_q = torch.tensor(
-            [[qadr(f"robot{i}_x"), qadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
-        self._robot_yaw_q = torch.tensor([qadr(f"robot{i}_yaw") for i in range(n)])
-        self._robot_xy_v = torch.tensor(
-            [[vadr(f"robot{i}_x"), vadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
-        self._robot_yaw_v = torch.tensor([vadr(f"robot{i}_yaw") for i in range(n)])
-        self._payload_q = torch.tensor(
-            [qadr("payload_x"), qadr("payload_y"), qadr("payload_yaw")])
+        self.team_model.bind(model)
+        stance = getattr(self.controller, "stance", None)
+        if stance is not None and hasattr(self.team_model, "set_stance"):
+            self.team_model.set_stance(*stance())  # a legged controller's standing pose
         sensors = [int(model.sensor(f"{p}_contact").adr[0]) for p in self._point_names]
         self._robot_points = torch.tensor(sensors[: 4 * n])
         self._payload_points = torch.tensor(sensors[4 * n:])
@@ -252,6 +263,7 @@ class TransportEnv(EnvBase):
         self._last_position = torch.zeros(B, n, 2)
         self._collision = torch.zeros(B, n, 4)
         self._payload_collision = torch.zeros(B, 1)
+        self._fell = torch.zeros(B, n, 1, dtype=torch.bool)
         # robot i's observation lists robots i, i+1, ..., i-1
         self._cyclic = (torch.arange(n)[:, None] + torch.arange(n)[None, :]) % n
         self._features = len(ROBOT_FEATURES) + self.range_rays
@@ -267,6 +279,7 @@ class TransportEnv(EnvBase):
             yaw=Unbounded((B, n, 1), device=dev),
             collision=Bounded(0.0, 1.0, (B, n, 4), device=dev),
             linear_command=Unbounded((B, n, 2), device=dev),
+            fell=Categorical(2, (B, n, 1), dtype=torch.bool, device=dev),
             cost=Unbounded((B, n, 1), device=dev),
             shape=(B, n), device=dev,
         )
@@ -330,17 +343,17 @@ class TransportEnv(EnvBase):
         robots = torch.stack([centre[:, :1] + cos * ax - sin * ay,
                               centre[:, 1:] + sin * ax + cos * ay], -1)  # [k, n, 2]
         rows = ids[:, None]
-        self._qpos[rows, self._robot_xy_q] = robots.reshape(k, -1)
-        self._qpos[rows, self._robot_yaw_q] = yaw
-        self._qpos[rows, self._payload_q] = torch.cat([centre, heading[:, None]], -1)
+        self.team_model.place(self._qpos, rows, robots, yaw, centre, heading)
         if self._movable_names:
             layout = self.scene.sample_layout(k, gen)
             self._geom_pos[rows, self._movable_ids, :2] = layout
         self.batch.forward(ids_np)
+        self.controller.reset(ids)
         self._step_count[ids] = 0
         self._last_position[ids] = robots.to(torch.float32)
         self._collision[ids] = self._robot_contacts(self._sensordata[ids])
         self._payload_collision[ids] = self._payload_contacts(self._sensordata[ids])
+        self._fell[ids] = False
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -354,9 +367,10 @@ class TransportEnv(EnvBase):
             bad = (~finite).nonzero().squeeze(-1).tolist()
             raise ValueError(f"non-finite ('agents', 'action') in envs {bad}")
         command = action.to("cpu", torch.float32).clamp(-self._command_high, self._command_high)
-        yaw = self._qpos[:, self._robot_yaw_q].to(torch.float32)
+        position, yaw, *_ = self.team_model.read(self._qpos, self._qvel)
+        yaw = yaw.squeeze(-1).to(torch.float32)
         self.controller.apply(command)
-        self._last_position.copy_(self._qpos[:, self._robot_xy_q].view(-1, self.n_agents, 2))
+        self._last_position.copy_(position)
 
         np.copyto(self._saved_state, self._state_np)
         failed = np.zeros(self.num_envs, dtype=bool)
@@ -370,6 +384,7 @@ class TransportEnv(EnvBase):
         failed |= ~np.isfinite(self._state_np.sum(-1))  # a NaN or inf anywhere in the row
         if failed.any():
             self._recover(np.flatnonzero(failed))
+        self._fell.copy_(self.team_model.fallen(self._qpos).unsqueeze(-1))
 
         contacts = self._recorded.amax(1)  # any contact during the step's substeps
         self._collision.copy_(self._robot_contacts(contacts))
@@ -409,11 +424,7 @@ class TransportEnv(EnvBase):
         B, n = self.num_envs, self.n_agents
         # one float64 -> float32 conversion of the (small) state rows, then views
         qpos, qvel = self._qpos.to(torch.float32), self._qvel.to(torch.float32)
-        position = qpos[:, self._robot_xy_q].view(B, n, 2)
-        yaw = qpos[:, self._robot_yaw_q].unsqueeze(-1)
-        velocity = qvel[:, self._robot_xy_v].view(B, n, 2)
-        yaw_rate = qvel[:, self._robot_yaw_v].unsqueeze(-1)
-        payload = qpos[:, self._payload_q]
+        position, yaw, velocity, yaw_rate, payload = self.team_model.read(qpos, qvel)
         heading = torch.cat([yaw, payload[:, 2:3, None]], 1)  # robots' yaws, then the payload's
         cos, sin = heading.cos(), heading.sin()  # [B, n + 1, 1]
         parts = [self._destination_f32.expand(B, n, 2), position, self._last_position,
@@ -439,6 +450,7 @@ class TransportEnv(EnvBase):
             "collision": self._collision.clone(),
             "linear_command": linear_command if linear_command is not None
             else torch.zeros(B, n, 2),
+            "fell": self._fell.clone(),
             "cost": zeros,
         }
         out = {
@@ -454,7 +466,8 @@ class TransportEnv(EnvBase):
         if reset_ids is None:
             arrived = (payload_position - self._destination_f32).norm(
                 dim=-1, keepdim=True) < self.arrival_radius
-            terminated = arrived & ~failed
+            fell = self._fell.any(1)
+            terminated = (arrived | fell) & ~failed
             truncated = ((self._step_count >= self.max_steps) | failed) & ~terminated
             agents["reward"] = zeros.clone()
             out.update(terminated=terminated, truncated=truncated,
@@ -476,6 +489,22 @@ class TransportEnv(EnvBase):
         if not self._movable_names:
             return None
         return self._geom_pos[:, self._movable_ids, :2].clone()
+
+
+def _team_model(robot: str, team: TeamSpec):
+    if robot == "go2":
+        from torchrl_collab.envs.legged import LeggedTeamModel
+
+        return LeggedTeamModel(team)
+    return PlanarTeamModel(team)
+
+
+def _default_controller(robot: str) -> LowLevelController:
+    if robot == "go2":
+        from torchrl_collab.envs.gait import Go2GaitController
+
+        return Go2GaitController()
+    return PlanarVelocityController()
 
 
 def _read_only_tensor(array: np.ndarray) -> torch.Tensor:

@@ -33,7 +33,7 @@ def build_env(config: TrainConfig, *, num_envs: int | None = None,
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
     return make_env(config.scene, num_envs=num_envs or config.num_envs,
                     seed=config.seed if seed is None else seed, cost_penalty=penalty,
-                    num_threads=config.num_threads or None)
+                    num_threads=config.num_threads or None, robot=config.robot)
 
 
 def build_policy_and_update(config: TrainConfig, env):

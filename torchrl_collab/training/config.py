@@ -17,6 +17,7 @@ from pathlib import Path
 METHODS = ("safe_happo", "uca", "happo", "mappo", "macpo")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 SCENE_NAMES = ("gate", "gate_narrow", "corridor", "forest")
+ROBOT_NAMES = ("planar", "go2")
 ACQUISITIONS = ("ei", "log_ei", "log_nei")
 
 
@@ -39,6 +40,11 @@ class TrainConfig:
 
     method: str = field(default="safe_happo", metadata={"cli": False})
     scene: str = field(default="gate", metadata={"help": f"one of {SCENE_NAMES}"})
+    robot: str = field(default="planar", metadata={
+        "help": f"one of {ROBOT_NAMES}: planar velocity bases or Go2 quadrupeds on legs"})
+    init_from: str = field(default="", metadata={
+        "help": "start from the networks (and multipliers) of this checkpoint.pt, "
+                "e.g. a planar run to fine-tune on --robot go2"})
     total_frames: int = field(default=8_100_000, metadata={"help": "env steps in all"})
     num_envs: int = field(default=300, metadata={"help": "parallel envs (300 in the paper)"})
     rollout_steps: int = field(default=100, metadata={"help": "steps per env per iteration"})
@@ -90,6 +96,7 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field and its allowed values."""
         choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS,
+                   "robot": ROBOT_NAMES,
                    "budget_horizon": ("episode", "discounted")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

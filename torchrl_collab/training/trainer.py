@@ -94,6 +94,8 @@ class Trainer:
         if config.resume:
             self._load(self.run_dir / CHECKPOINT)
         else:
+            if config.init_from:
+                self.initialise_from(config.init_from)
             config.save(self.run_dir / "config.json")
         self._last_good = self._state()
         self.logger = self._make_logger()
@@ -279,6 +281,19 @@ class Trainer:
         os.replace(tmp, path)
         return path
 
+    def initialise_from(self, path: str | Path) -> None:
+        """Start from another run's networks and multipliers (fresh optimisers, counters
+        and allocator), e.g. to fine-tune a planar-trained team on legs."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"--init-from: no such checkpoint {str(path)!r}")
+        saved = torch.load(path, weights_only=False)
+        method = saved.get("config", {}).get("method")
+        if method is not None and method != self.config.method:
+            raise ValueError(f"--init-from: {str(path)!r} is a {method!r} run; this recipe "
+                             f"trains {self.config.method!r}")
+        self.update.load_state_dict(saved["state"]["update"])
+
     def _load(self, path: Path) -> None:
         if not path.is_file():
             raise FileNotFoundError(f"--resume: no {CHECKPOINT} in {path.parent}")
@@ -327,7 +342,8 @@ class Trainer:
         base = self.env.base_env if hasattr(self.env, "base_env") else self.env
         # the team the policy was trained with (e.g. three robots), on unseen seeds
         result = evaluate(self.policy, scene=cfg.scene, trials=cfg.eval_trials,
-                          seed=cfg.evaluation_seed, env_kwargs={"team": base.team})
+                          seed=cfg.evaluation_seed, robot=cfg.robot,
+                          env_kwargs={"team": base.team})
         result.save(self.run_dir / "eval.json")
         summary = {**result.row(), "method": cfg.method, "frames": self.frames,
                    "train_time_s": round(self.elapsed, 1), "rollbacks": self.rollbacks}

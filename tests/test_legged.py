@@ -1,0 +1,294 @@
+"""The Go2 team: model, kinematics, gait controller, falls, contacts, policy adapter."""
+
+import math
+
+import mujoco
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_collab.envs import (
+    GO2,
+    LocomotionPolicyController,
+    TeamSpec,
+    TransportEnv,
+    make_env,
+)
+from torchrl_collab.envs.go2 import joint_names, leg_fk, leg_ik
+from torchrl_collab.envs.legged import TRUNK_HEIGHT, quat_rotate, quat_rotate_inverse, quat_yaw
+from torchrl_collab.envs.scenes import Obstacle, Region, TransportScene
+
+torch.set_num_threads(1)
+
+OPEN = TransportScene("open", (), Region((0.0, 0.0), (0.2, 0.2)), (50.0, 0.0), (-5, 5, -5, 5),
+                      heading_range=(math.pi / 2, math.pi / 2), robot_yaw_range=(0.0, 0.0))
+
+
+def legged(scene=OPEN, num_envs=2, **kw):
+    return TransportEnv(scene, num_envs=num_envs, robot="go2", seed=0, num_threads=1, **kw)
+
+
+def run(env, command, steps, td=None):
+    """Hold ``command`` ([3] or [B, n, 3]) for ``steps`` from ``td`` (default: a reset);
+    returns the stacked rollout."""
+    td = env.reset() if td is None else td
+    action = torch.as_tensor(command, dtype=torch.float32).expand(env.num_envs, env.n_agents, 3)
+    out = []
+    for _ in range(steps):
+        td = env.step(td.set(("agents", "action"), action.clone()))
+        out.append(td["next"].clone())
+        td = td["next"]
+    return torch.stack(out, 1)
+
+
+# ------------------------------------------------------------------ model
+def test_model_carries_the_published_figures():
+    env = legged(num_envs=1)
+    m = env.mj_model
+    trunk = m.body("robot0").id
+    subtree = [b for b in range(m.nbody) if _ancestor(m, b, trunk)]
+    platform_and_rod = m.body_mass[m.body("robot0_platform").id] + m.body_mass[m.body("payload").id]
+    robot_mass = m.body_mass[subtree].sum() - platform_and_rod
+    assert robot_mass == pytest.approx(GO2.mass, abs=1e-6) and 14.5 < robot_mass < 15.5
+    assert m.body_mass[trunk] == pytest.approx(6.921)
+    hip = m.body("robot0_FL_hip").pos
+    assert hip.tolist() == pytest.approx([0.1934, 0.0465, 0.0])
+    assert m.body("robot0_RR_thigh").pos.tolist() == pytest.approx([0.0, -0.0955, 0.0])
+    for leg, thigh in (("FL", (-1.5708, 3.4907)), ("RR", (-0.5236, 4.5379))):
+        assert m.joint(f"robot0_{leg}_thigh").range.tolist() == pytest.approx(thigh)
+        assert m.joint(f"robot0_{leg}_calf").range.tolist() == pytest.approx([-2.7227, -0.83776])
+    assert m.actuator("robot1_FR_calf").forcerange.tolist() == pytest.approx([-45.43, 45.43])
+    assert m.actuator("robot1_FR_hip").forcerange.tolist() == pytest.approx([-23.7, 23.7])
+    # primitive geometry only, and a yaw hinge under each platform
+    assert not m.nmesh
+    assert m.jnt_type[m.joint("robot1_platform").id] == mujoco.mjtJoint.mjJNT_HINGE
+    assert m.jnt_axis[m.joint("robot1_platform").id].tolist() == [0, 0, 1]
+    assert m.opt.timestep == 0.005 and env.frame_skip == 35
+
+
+def _ancestor(m, body, root):
+    while body != 0:
+        if body == root:
+            return True
+        body = m.body_parentid[body]
+    return False
+
+
+def test_leg_ik_inverts_fk_over_the_workspace():
+    gen = torch.Generator().manual_seed(0)
+    q = torch.stack([torch.empty(500).uniform_(-0.5, 0.5, generator=gen),
+                     torch.empty(500).uniform_(0.0, 1.5, generator=gen),
+                     torch.empty(500).uniform_(-2.5, -0.9, generator=gen)], -1).double()
+    for side in (1.0, -1.0):
+        s = torch.full((500,), side, dtype=torch.float64)
+        foot = leg_fk(q, side=s)
+        assert torch.allclose(leg_ik(foot, side=s), q, atol=1e-8)
+    # out of reach: clamped to the longest leg, never NaN
+    far = leg_ik(torch.tensor([[0.0, 0.0955, -2.0]]), side=torch.tensor([1.0]))
+    assert torch.isfinite(far).all() and far[0, 2] > -0.05
+
+
+def test_leg_fk_matches_mujoco():
+    env = legged(num_envs=1)
+    m, d = env.mj_model, mujoco.MjData(env.mj_model)
+    q = torch.tensor([0.3, 0.6, -1.2], dtype=torch.float64)
+    for j, name in enumerate(joint_names("robot0")[:3]):  # front left
+        d.qpos[m.joint(name).qposadr[0]] = q[j]
+    mujoco.mj_kinematics(m, d)
+    trunk = d.xpos[m.body("robot0").id]
+    foot = d.site_xpos[m.site("robot0_FL_foot").id]
+    expected = leg_fk(q[None], side=torch.tensor([1.0], dtype=torch.float64))[0]
+    expected = expected + torch.tensor([0.1934, 0.0465, 0.0], dtype=torch.float64)
+    assert (foot - trunk).tolist() == pytest.approx(expected.tolist(), abs=1e-6)
+
+
+def test_quaternion_helpers():
+    q = torch.tensor([math.cos(0.4), 0.0, 0.0, math.sin(0.4)])
+    assert float(quat_yaw(q)) == pytest.approx(0.8)
+    v = torch.tensor([0.3, -0.2, 0.5])
+    assert torch.allclose(quat_rotate_inverse(q, quat_rotate(q, v)), v, atol=1e-6)
+
+
+# ------------------------------------------------------------------ the controller
+def test_team_stands_still_for_two_seconds():
+    env = legged()
+    start = env.reset()
+    td = run(env, [0.0, 0.0, 0.0], steps=12, td=start)  # 2.1 s
+    start = start["agents", "position"]
+    drift = (td["agents", "position"][:, -1] - start).norm(dim=-1)
+    assert drift.max() < 0.1
+    assert not td["agents", "fell"].any() and not td["terminated"].any()
+    height = env._qpos[:, env.team_model.z_q]
+    assert ((height - TRUNK_HEIGHT).abs() < 0.02).all()
+    # footsteps never count as collisions
+    assert td["agents", "collision"].sum() == 0
+
+
+@pytest.mark.parametrize("command", [(0.6, 0.0, 0.0), (0.0, 0.4, 0.0), (0.0, 0.0, 1.0)])
+def test_constant_command_is_tracked(command):
+    env = legged(num_envs=1)
+    td = run(env, command, steps=10)
+    pos, yaw = td["agents", "position"][0], td["agents", "yaw"][0, :, :, 0]  # [T, n, ...]
+    dt = env.control_dt
+    late = slice(4, None)
+    d = (pos[1:] - pos[:-1])[late]
+    heading = (yaw[:-1] + 0.5 * torch.remainder(yaw[1:] - yaw[:-1] + math.pi, 2 * math.pi)
+               - 0.5 * math.pi)[late]
+    vx = (heading.cos() * d[..., 0] + heading.sin() * d[..., 1]) / dt
+    vy = (-heading.sin() * d[..., 0] + heading.cos() * d[..., 1]) / dt
+    wz = (torch.remainder(yaw[1:] - yaw[:-1] + math.pi, 2 * math.pi) - math.pi)[late] / dt
+    achieved = torch.tensor([vx.mean(), vy.mean(), wz.mean()])
+    assert achieved.tolist() == pytest.approx(list(command), abs=0.1)
+    assert not td["agents", "fell"].any()
+
+
+def test_shove_that_tips_a_robot_is_a_fall_and_spares_the_other_envs():
+    env = make_env(OPEN, num_envs=2, seed=0, robot="go2", num_threads=1)
+    base = env.base_env
+    td = env.reset()
+    force = base.batch.bind("xfrc_applied")
+    force[0, base.mj_model.body("robot0").id, 3] = 400.0  # a roll torque on env 0's robot 0
+    fell_at = None
+    for t in range(12):
+        td = env.step(td.set(("agents", "action"), torch.zeros(2, 2, 3)))
+        if td["next", "terminated"][0]:
+            fell_at = t
+            break
+        td = td["next"]
+    force[:] = 0.0
+    assert fell_at is not None
+    nxt = td["next"]
+    assert nxt["agents", "fell"][0].any() and not nxt["agents", "fell"][1].any()
+    assert nxt["episode", "fell"][0] and not nxt["episode", "arrived"][0]
+    assert not nxt["terminated"][1] and not nxt["physics_failure"].any()
+    # the fallen env resets cleanly; the other one keeps walking
+    td = env.reset(nxt.set("_reset", nxt["done"].clone()))
+    assert torch.isfinite(td["agents", "observation"]).all()
+    assert not td["agents", "fell"].any()
+
+
+def test_touching_an_obstacle_counts_for_any_team_part():
+    wall = TransportScene("wall", (Obstacle("box", (0.75, 0.0), (0.05, 2.0)),),
+                          Region((0.0, 0.0), (0.01, 0.01)), (5.0, 0.0), (-3, 3, -3, 3),
+                          heading_range=(math.pi / 2, math.pi / 2), robot_yaw_range=(0.0, 0.0))
+    env = legged(wall, num_envs=1)
+    td = run(env, [0.6, 0.0, 0.0], steps=8)
+    assert td["agents", "collision"].sum() > 0
+    assert not td["agents", "fell"].any()
+
+
+# ------------------------------------------------------------------ env contract
+def test_legged_env_specs_and_keys_match_the_planar_team():
+    legs = make_env("gate", num_envs=3, seed=0, robot="go2", num_threads=1)
+    check_env_specs(legs)
+    flat = make_env("gate", num_envs=3, seed=0, num_threads=1)
+    assert set(legs.observation_spec.keys(True, True)) == set(flat.observation_spec.keys(True, True))
+    assert legs.full_action_spec == flat.full_action_spec
+
+
+def test_legged_env_is_deterministic_under_a_seed():
+    a, b = legged(num_envs=2), legged(num_envs=2)
+    command = torch.tensor([0.5, 0.1, 0.3])
+    ta, tb = run(a, command, 4), run(b, command, 4)
+    assert torch.equal(ta["agents", "observation"], tb["agents", "observation"])
+
+
+def test_bad_robot_and_bad_commands():
+    with pytest.raises(ValueError, match=r"robot must be one of \['planar', 'go2'\]"):
+        TransportEnv("gate", num_envs=1, robot="go3")
+    env = legged(num_envs=2)
+    td = env.reset()
+    bad = torch.zeros(2, 2, 3)
+    bad[1, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"non-finite .* envs \[1\]"):
+        env.step(td.set(("agents", "action"), bad))
+    big = torch.tensor([9.0, 0.0, 0.0]).expand(2, 2, 3).clone()
+    out = env.step(env.reset().set(("agents", "action"), big))["next"]
+    # clipped to the command bound before the controller sees it
+    assert out["agents", "linear_command"].norm(dim=-1).max() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_gait_controller_rejects_bad_settings():
+    from torchrl_collab.envs import Go2GaitController
+
+    with pytest.raises(ValueError, match="duty must be in"):
+        Go2GaitController(duty=1.0)
+    with pytest.raises(ValueError, match="decimation must be an integer >= 1"):
+        Go2GaitController(decimation=0)
+    with pytest.raises(ValueError, match="kp must be > 0"):
+        Go2GaitController(kp=0.0)
+
+
+def test_legged_team_of_one_and_of_three():
+    for n in (1, 3):
+        env = TransportEnv(OPEN, num_envs=1, robot="go2", seed=0, num_threads=1,
+                           team=TeamSpec(n_robots=n))
+        td = run(env, [0.0, 0.0, 0.0], steps=3)
+        assert td["agents", "position"].shape[-2] == n and not td["agents", "fell"].any()
+
+
+# ------------------------------------------------------------------ policy adapter
+class _Constant(torch.nn.Module):
+    def __init__(self, value: float):
+        super().__init__()
+        self.value = value
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.full((obs.shape[0], 12), self.value) + 0.0 * obs[:, :12]
+
+
+def test_policy_adapter_observation_layout():
+    controller = LocomotionPolicyController(_Constant(0.0))
+    env = legged(num_envs=2, controller=controller)
+    env.reset()
+    controller.apply(torch.tensor([0.4, -0.2, 0.8]).expand(2, 2, 3))
+    obs = controller.observation()
+    assert obs.shape == (2, 2, 45)
+    assert torch.allclose(obs[..., 3:6], torch.tensor([0.0, 0.0, -1.0]), atol=1e-6)
+    assert obs[0, 0, 6:9].tolist() == pytest.approx([0.8, -0.4, 0.2])  # legged_gym scales
+    assert obs[..., 33:45].abs().max() == 0  # no action yet
+    # joints start in the default pose: positions minus defaults are zero
+    assert obs[..., 9:21].abs().max() < 1e-6
+
+
+def test_policy_adapter_runs_an_exported_torchscript_policy(tmp_path):
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(45, 16), torch.nn.Tanh(), torch.nn.Linear(16, 12))
+    with torch.no_grad():
+        net[-1].weight.mul_(0.01)
+        net[-1].bias.zero_()
+    path = tmp_path / "walk.pt"
+    torch.jit.save(torch.jit.trace(net, torch.zeros(1, 45)), str(path))
+    controller = LocomotionPolicyController(path, action_scale=(0.125, 0.25, 0.25))
+    env = legged(num_envs=2, controller=controller)
+    td = run(env, [0.3, 0.0, 0.0], steps=3)
+    assert torch.isfinite(td["agents", "observation"]).all()
+    obs = controller.observation().reshape(-1, 45)
+    with torch.no_grad():
+        action = net(obs)
+    # the targets it writes are default + scale * action, in the policy's joint order
+    targets = controller.joint_targets().reshape(-1, 12)
+    scale = torch.tensor([0.125, 0.25, 0.25]).repeat(4)
+    expected = torch.tensor(GO2.default_pose).repeat(4) + scale * action
+    assert torch.allclose(targets, expected, atol=1e-5)
+
+
+def test_policy_adapter_joint_order_and_bad_input(tmp_path):
+    order = [f"{leg}_{j}" for j in ("hip", "thigh", "calf") for leg in ("FL", "FR", "RL", "RR")]
+    controller = LocomotionPolicyController(_Constant(1.0), joint_order=order,
+                                            action_scale=list(range(1, 13)))
+    env = legged(num_envs=1, controller=controller)
+    env.reset()
+    targets = controller.joint_targets()[0, 0]
+    # the policy's k-th joint is order[k]; its scale is k + 1
+    ours = [f"{leg}_{j}" for leg in ("FL", "FR", "RL", "RR") for j in ("hip", "thigh", "calf")]
+    default = torch.tensor(GO2.default_pose).repeat(4)
+    for k, name in enumerate(order):
+        i = ours.index(name)
+        assert float(targets[i]) == pytest.approx(float(default[i]) + (k + 1))
+    with pytest.raises(ValueError, match="joint_order must be a permutation"):
+        LocomotionPolicyController(_Constant(0.0), joint_order=ours[:11] + ["FL_hip"])
+    with pytest.raises(ValueError, match="action_scale must have 1, 3 or 12 numbers"):
+        LocomotionPolicyController(_Constant(0.0), action_scale=[1.0, 2.0])
+    with pytest.raises(FileNotFoundError, match="policy: no such file"):
+        LocomotionPolicyController(tmp_path / "missing.pt")

@@ -1,0 +1,387 @@
+"""``Go2GaitController``: a model-based trot that tracks body-frame ``(vx, vy, yaw rate)``.
+
+Every ``decimation`` physics substeps (50 Hz at the default 5 ms timestep) the controller
+computes, in torch and for every leg of every robot of every env at once:
+
+1. the gait clock: a phase ``phi`` advancing by ``dt / period``; diagonal legs (FL+RR,
+   FR+RL) share a phase, half a period apart (a trot), each in stance for ``duty`` of
+   the period;
+2. each foot's target in the trunk's heading frame (yaw only, gravity-levelled):
+   a stance foot stays where it touched down, moving under the trunk at the commanded
+   velocity, ``p = p_touchdown - v_foot * t``, with ``v_foot = (vx, vy) + omega x r``
+   at the foot's nominal position ``r``; a swing foot travels from lift-off to the
+   Raibert point ``r + v_foot T_stance / 2 + k (v_measured - v_foot)`` on a smooth
+   path (``s - sin(2 pi s) / 2 pi``) lifted by ``swing_height sin(pi s)``; its height is
+   the stance height under the trunk, so the trunk is held level and at ``height``;
+3. analytic leg IK (:func:`~torchrl_collab.envs.go2.leg_ik`) to joint angles ``q``, plus,
+   for a stance leg, the deflection ``J(q)^T f / kp`` that makes the joint PD carry the
+   leg's share ``f = (0, 0, -m g / stance legs)`` of the robot's weight (without it every
+   loaded leg sags, and the sag of a backward knee walks the robot backwards); written to
+   MuJoCo position actuators (joint PD, ``kp``/``kd``, the Go2's torque limits), which
+   MuJoCo applies at every substep in C.
+
+The clock carries over from one control step to the next, so the inner rate does not have
+to divide the env's control step. No per-env Python runs: one torch evaluation per tick
+serves the whole batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import mujoco.batch
+import numpy as np
+import torch
+
+from torchrl_collab.envs.controllers import LowLevelController
+from torchrl_collab.envs.go2 import GO2, Go2Spec, joint_names, leg_ik, leg_jacobian
+from torchrl_collab.envs.legged import TRUNK_HEIGHT, quat_rotate_inverse, stance_pose
+
+#: Trot: the phase offset of each leg (FL, FR, RL, RR).
+TROT_OFFSETS = (0.0, 0.5, 0.5, 0.0)
+
+
+class JointPDController(LowLevelController):
+    """Shared part of the legged controllers: MuJoCo position actuators on the 12 joints
+    of every robot, and an inner loop that recomputes the joint targets every
+    ``decimation`` substeps (the clock carries over between control steps).
+
+    Subclasses implement :meth:`joint_targets` (``[B, n, 12]`` from the state) and
+    :meth:`stance` (the pose the robots stand in at reset), and may override :meth:`reset`.
+
+    Args:
+        spec: the quadruped.
+        kp: joint stiffness, N m/rad.
+        kd: joint damping, N m s/rad.
+        decimation: physics substeps per inner control tick (>= 1).
+    """
+
+    def __init__(self, *, spec: Go2Spec = GO2, kp: float, kd: float, decimation: int):
+        for name, value in (("kp", kp), ("kd", kd)):
+            if not value > 0:
+                raise ValueError(f"{type(self).__name__}: {name} must be > 0, got {value}")
+        if isinstance(decimation, bool) or not isinstance(decimation, int) or decimation < 1:
+            raise ValueError(f"{type(self).__name__}: decimation must be an integer >= 1, "
+                             f"got {decimation!r}")
+        self.spec, self.kp, self.kd, self.decimation = spec, kp, kd, decimation
+        self._ticks_done = 0  # substeps since the last tick
+
+    # ------------------------------------------------------------------ model
+    def add_actuators(self, root, body, *, prefix: str, robot) -> None:
+        limits, ranges = self.spec.torque_limits(), self.spec.joint_ranges()
+        for j, name in enumerate(joint_names(prefix)):
+            root.actuator.add("position", name=name, joint=name, kp=self.kp, kv=self.kd,
+                              forcelimited=True, forcerange=[-limits[j].item(), limits[j].item()],
+                              ctrllimited=True, ctrlrange=ranges[j].tolist())
+
+    def bind(self, batch, model, n_robots: int) -> None:
+        ids = [model.actuator(name).id for i in range(n_robots)
+               for name in joint_names(f"robot{i}")]
+        if ids != list(range(ids[0], ids[0] + 12 * n_robots)):
+            raise RuntimeError(f"{type(self).__name__} expects its actuators to be contiguous")
+        B = batch.nsim
+        self.num_envs, self.n_robots = B, n_robots
+        self.timestep = float(model.opt.timestep)
+        self.tick_dt = self.decimation * self.timestep
+        self._ctrl = torch.from_numpy(batch.bind("ctrl"))[:, ids[0]: ids[0] + 12 * n_robots]
+        self._qpos = torch.from_numpy(batch.bind("qpos"))
+        self._qvel = torch.from_numpy(batch.bind("qvel"))
+        root_q = torch.tensor([int(model.joint(f"robot{i}_root").qposadr[0])
+                               for i in range(n_robots)])
+        root_v = torch.tensor([int(model.joint(f"robot{i}_root").dofadr[0])
+                               for i in range(n_robots)])
+        self._z_q = root_q + 2
+        self._quat_q = (root_q[:, None] + 3 + torch.arange(4)).reshape(-1)
+        self._lin_v = (root_v[:, None] + torch.arange(3)).reshape(-1)
+        self._ang_v = (root_v[:, None] + 3 + torch.arange(3)).reshape(-1)
+        joints = [model.joint(j) for i in range(n_robots) for j in joint_names(f"robot{i}")]
+        self._joint_q = torch.tensor([int(j.qposadr[0]) for j in joints])
+        self._joint_v = torch.tensor([int(j.dofadr[0]) for j in joints])
+        self._command = torch.zeros(B, n_robots, 3)
+        self._chunks: dict[int, dict[str, np.ndarray]] = {}
+        self.reset(torch.arange(B))
+
+    def stance(self) -> tuple[torch.Tensor, float]:
+        """Joint angles ``[12]`` of the pose the robots stand in at reset, and the trunk
+        height over flat ground in that pose (m)."""
+        raise NotImplementedError
+
+    def reset(self, ids: torch.Tensor) -> None:
+        """Restart the inner state of envs ``ids`` (called by the env at their reset)."""
+        self._command[ids] = 0.0
+        self._ctrl[ids] = self.stance()[0].to(self._ctrl.dtype).repeat(self.n_robots)
+
+    def apply(self, commands: torch.Tensor) -> None:
+        self._command.copy_(commands)
+
+    # ------------------------------------------------------------------ state
+    def trunk_state(self):
+        """Trunk quaternion ``[B, n, 4]``, height ``[B, n]``, body-frame linear and angular
+        velocity ``[B, n, 3]`` each (float32)."""
+        B, n = self.num_envs, self.n_robots
+        qpos, qvel = self._qpos, self._qvel
+        quat = qpos[:, self._quat_q].to(torch.float32).view(B, n, 4)
+        height = qpos[:, self._z_q].to(torch.float32)
+        v_world = qvel[:, self._lin_v].to(torch.float32).view(B, n, 3)
+        omega = qvel[:, self._ang_v].to(torch.float32).view(B, n, 3)  # body frame already
+        return quat, height, quat_rotate_inverse(quat, v_world), omega
+
+    def joint_targets(self) -> torch.Tensor:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ loop
+    def advance(self, batch, nstep: int, *, record: tuple[str, ...], out: dict | None):
+        """Step ``nstep`` substeps in chunks that end at the inner ticks.
+
+        A simulation that raises in a chunk is reported once, at the end, in one
+        :class:`mujoco.batch.SimulationError`, after the others finished every chunk.
+        """
+        out = out if out is not None else {
+            key: np.zeros((self.num_envs, nstep, *_record_shape(batch, key)))
+            for key in record}
+        failed: list[np.ndarray] = []
+        message = ""
+        done = 0
+        while done < nstep:
+            if self._ticks_done == 0:
+                self._ctrl.copy_(self.joint_targets().reshape(self.num_envs, -1))
+            k = min(self.decimation - self._ticks_done, nstep - done)
+            chunk = self._chunk(batch, k, record)
+            try:
+                batch.rollout(k, record=record, out=chunk)
+            except mujoco.batch.SimulationError as err:
+                failed.append(np.asarray(err.ids))
+                message = message or str(err)
+            for key in record:
+                out[key][:, done: done + k] = chunk[key]
+            done += k
+            self._ticks_done = (self._ticks_done + k) % self.decimation
+        if failed:
+            raise mujoco.batch.SimulationError(np.unique(np.concatenate(failed)), message)
+        return out
+
+    def _chunk(self, batch, k: int, record: tuple[str, ...]) -> dict[str, np.ndarray]:
+        buffers = self._chunks.get(k)
+        if buffers is None or set(buffers) != set(record):
+            buffers = {key: np.zeros((self.num_envs, k, *_record_shape(batch, key)))
+                       for key in record}
+            self._chunks[k] = buffers
+        return buffers
+
+
+def _record_shape(batch, key: str) -> tuple[int, ...]:
+    return tuple(batch.bind(key).shape[1:])
+
+
+class Go2GaitController(JointPDController):
+    """A trot with Raibert foot placement and analytic leg IK (see the module docstring).
+
+    Keyword Args:
+        spec: the quadruped (:data:`~torchrl_collab.envs.go2.GO2`).
+        period: gait period, s.
+        duty: fraction of the period a foot is in stance.
+        swing_height: apex of a swing foot, m.
+        height: trunk-centre height to hold, m.
+        feedback: Raibert gain ``k`` on the velocity error at touchdown, s.
+        max_stride: bound of a foot's offset from its nominal position, m.
+        calibration_gain, calibration_offset: open loop, this trot on flat ground
+            achieves ``gain * command + offset`` per axis (vx, vy, yaw rate): it walks
+            backwards at about 0.26 m/s when asked to stand and reaches 0.85 of a
+            forward command (fitted over commands in the bounds with
+            ``python benchmarks/legged_tracking.py --calibrate``); the gait executes
+            ``(command - offset) / gain``.
+        integral: gain (1/s) of the integral of the (low-passed) velocity error that
+            shifts the executed command; it removes what the calibration leaves.
+        max_correction: bound of that shift, per axis (m/s, rad/s).
+        height_integral: gain (1/s) of the integral of the trunk height error.
+        heading_gain: stance feet turn by ``-heading_gain * (psi_ref - psi)`` about the
+            trunk centre, ``psi_ref`` integrating the commanded yaw rate.
+        kp, kd: joint PD gains (MuJoCo position actuators).
+        decimation: physics substeps per tick (2 at 5 ms: 100 Hz).
+
+    The default period equals the env's 0.175 s control step, so every command the
+    high-level policy gives lasts one whole trot cycle and the cycle's sway averages
+    out of the velocity it achieves (a real Go2 trots at about 2 to 3 Hz; this one
+    steps at 5.7 Hz).
+
+    Examples:
+        >>> from torchrl_collab.envs import TransportEnv
+        >>> env = TransportEnv("gate", num_envs=2, robot="go2", seed=0)
+        >>> type(env.controller).__name__, env.frame_skip
+        ('Go2GaitController', 35)
+    """
+
+    def __init__(self, *, spec: Go2Spec = GO2, period: float = 0.175, duty: float = 0.5,
+                 swing_height: float = 0.06, height: float = TRUNK_HEIGHT,
+                 feedback: float = 0.08, max_stride: float = 0.16,
+                 calibration_gain: tuple[float, float, float] = (0.85, 0.96, 1.0),
+                 calibration_offset: tuple[float, float, float] = (-0.26, 0.0, 0.0),
+                 integral: float = 0.25, max_correction: float = 0.3,
+                 height_integral: float = 2.0,
+                 heading_gain: float = 1.0, kp: float = 120.0,
+                 kd: float = 3.0, decimation: int = 2):
+        super().__init__(spec=spec, kp=kp, kd=kd, decimation=decimation)
+        for name, value in (("period", period), ("swing_height", swing_height),
+                            ("height", height), ("max_stride", max_stride)):
+            if not value > 0:
+                raise ValueError(f"Go2GaitController: {name} must be > 0, got {value}")
+        if not 0 < duty < 1:
+            raise ValueError(f"Go2GaitController: duty must be in (0, 1), got {duty}")
+        if not feedback >= 0:
+            raise ValueError(f"Go2GaitController: feedback must be >= 0, got {feedback}")
+        self.period, self.duty, self.swing_height = period, duty, swing_height
+        self.height, self.feedback, self.max_stride = height, feedback, max_stride
+        for name, value in (("integral", integral), ("max_correction", max_correction),
+                            ("height_integral", height_integral)):
+            if not value >= 0:
+                raise ValueError(f"Go2GaitController: {name} must be >= 0, got {value}")
+        self.integral, self.max_correction = integral, max_correction
+        gain = torch.as_tensor(calibration_gain, dtype=torch.float32)
+        offset = torch.as_tensor(calibration_offset, dtype=torch.float32)
+        if gain.shape != (3,) or offset.shape != (3,) or not bool((gain > 0).all()):
+            raise ValueError("Go2GaitController: calibration_gain must be 3 numbers > 0 and "
+                             f"calibration_offset 3 numbers, got {calibration_gain} and "
+                             f"{calibration_offset}")
+        self.calibration_gain, self.calibration_offset = gain, offset
+        self.height_integral = height_integral
+        if not heading_gain >= 0:
+            raise ValueError(f"Go2GaitController: heading_gain must be >= 0, got {heading_gain}")
+        self.heading_gain = heading_gain
+        self._offsets = torch.tensor(TROT_OFFSETS)
+        hips = spec.hip_positions()
+        sides = spec.sides()
+        self._hips = hips  # [4, 3] trunk frame
+        self._sides = sides
+        self._hip_footholds = torch.stack([hips[:, 0], hips[:, 1] + sides * spec.thigh_offset],
+                                          -1)
+        # at bind: the footholds (shifted under the centre of mass) and, for a unit yaw
+        # rate, the velocity omega x r of each: (-r_y, r_x)
+        self._nominal = self._turn = None
+
+    def stance(self) -> tuple[torch.Tensor, float]:
+        """Every foot under its thigh, the trunk at ``height``."""
+        return stance_pose(self.spec, self.height), self.height
+
+    def bind(self, batch, model, n_robots: int) -> None:
+        B = batch.nsim
+        # Centre the footholds under the robot's own centre of mass (the thighs hang
+        # behind the hips, so it sits behind the trunk centre): a trot about any other
+        # point tips the trunk the same way every step and walks it off.
+        self._nominal = self._hip_footholds + torch.tensor([_com_offset(model, self.stance()[0]),
+                                                            0.0])
+        self._turn = torch.stack([-self._nominal[:, 1], self._nominal[:, 0]], -1)
+        # what one robot carries: its own mass and its share of the payload
+        self._weight = float(model.body_mass.sum()) / n_robots * float(-model.opt.gravity[2])
+        self._phase = torch.zeros(B, n_robots)
+        self._anchor = self._nominal.expand(B, n_robots, 4, 2).clone()
+        self._target = self._anchor.clone()
+        self._was_stance = torch.ones(B, n_robots, 4, dtype=torch.bool)
+        self._velocity = torch.zeros(B, n_robots, 3)    # low-passed (vx, vy, yaw rate)
+        self._correction = torch.zeros(B, n_robots, 3)  # integral of the tracking error
+        self._lift = torch.zeros(B, n_robots)           # integral of the height error
+        self._heading = torch.zeros(B, n_robots)        # reference heading (integrated command)
+        self._heading_set = torch.zeros(B, n_robots, dtype=torch.bool)
+        super().bind(batch, model, n_robots)
+
+    def reset(self, ids: torch.Tensor) -> None:
+        super().reset(ids)
+        self._phase[ids] = 0.0
+        self._anchor[ids] = self._nominal
+        self._target[ids] = self._nominal
+        self._was_stance[ids] = (self._offsets % 1.0) < self.duty
+        self._velocity[ids] = 0.0
+        self._correction[ids] = 0.0
+        self._lift[ids] = 0.0
+        self._heading_set[ids] = False
+
+    def joint_targets(self) -> torch.Tensor:
+        quat, height, v_body, omega = self.trunk_state()
+        # Slow loops on top of the gait: the measured velocity low-passed over a gait
+        # period; an integral of its error shifts the command the gait executes
+        # (cancels the trot's steady drift), and one of the height error extends the legs.
+        measured = torch.cat([v_body[..., :2], omega[..., 2:]], -1)
+        smooth = min(1.0, self.tick_dt / self.period)
+        self._velocity += smooth * (measured - self._velocity)
+        self._correction = (self._correction + self.integral * self.tick_dt
+                            * (self._command - self._velocity)).clamp(
+            -self.max_correction, self.max_correction)
+        self._lift = (self._lift + self.height_integral * self.tick_dt
+                      * (self.height - height)).clamp(0.0, 0.08)
+        # open loop this trot achieves gain * command + offset (see calibration_gain):
+        # execute the command that achieves the requested one, plus the integral's residual
+        cmd = (self._command - self.calibration_offset) / self.calibration_gain \
+            + self._correction
+        # Heading servo: the reference heading integrates the commanded yaw rate; stance
+        # feet turn by -heading_gain * error about the trunk centre, so the trunk turns
+        # towards the reference within a step (the trot's yaw wobble is corrected at
+        # once rather than averaged out by the integral above).
+        yaw = torch.atan2(2 * (quat[..., 0] * quat[..., 3] + quat[..., 1] * quat[..., 2]),
+                          1 - 2 * (quat[..., 2] ** 2 + quat[..., 3] ** 2))
+        self._heading = torch.where(self._heading_set, self._heading, yaw)
+        self._heading_set.fill_(True)
+        self._heading = self._heading + self._command[..., 2] * self.tick_dt
+        error = torch.remainder(self._heading - yaw + math.pi, 2 * math.pi) - math.pi
+        error = error.clamp(-0.15, 0.15)
+        self._heading = yaw + error
+        self._phase = (self._phase + self.tick_dt / self.period) % 1.0
+        leg_phase = (self._phase[..., None] + self._offsets) % 1.0  # [B, n, 4]
+        stance = leg_phase < self.duty
+        t_stance = self.duty * self.period
+
+        v_foot = cmd[..., None, :2] + cmd[..., None, 2:3] * self._turn  # [B, n, 4, 2]
+        v_meas = v_body[..., None, :2] + omega[..., None, 2:3] * self._turn
+        # a phase change starts the new segment where the last target was
+        switched = stance != self._was_stance
+        self._anchor = torch.where(switched[..., None], self._target, self._anchor)
+        self._was_stance = stance
+
+        s_stance = (leg_phase / self.duty)[..., None]
+        stance_xy = self._anchor - v_foot * (s_stance * t_stance)
+        turn = -self.heading_gain * error[..., None, None]  # small angle: rotate by turn
+        stance_xy = stance_xy + turn * torch.stack([-stance_xy[..., 1], stance_xy[..., 0]], -1)
+        s_swing = ((leg_phase - self.duty) / (1 - self.duty)).clamp(0, 1)[..., None]
+        touchdown = self._nominal + v_foot * (t_stance / 2) + self.feedback * (v_meas - v_foot)
+        blend = s_swing - torch.sin(2 * math.pi * s_swing) / (2 * math.pi)
+        swing_xy = self._anchor + (touchdown - self._anchor) * blend
+        xy = torch.where(stance[..., None], stance_xy, swing_xy)
+        xy = self._nominal + (xy - self._nominal).clamp(-self.max_stride, self.max_stride)
+        self._target = xy
+
+        lift = torch.where(stance, 0.0, self.swing_height * torch.sin(math.pi * s_swing[..., 0]))
+        z = (lift - (self.height + self._lift[..., None] - self.spec.foot_radius))[..., None]
+        foot_trunk = torch.cat([xy, z], -1)  # trunk frame: stiff stance legs hold it level
+        foot_hip = foot_trunk - self._hips
+        q = leg_ik(foot_hip, side=self._sides, spec=self.spec)  # [B, n, 4, 3]
+        # weight compensation: torque J^T f of a stance foot pushing down, as a target offset
+        load = self._weight / stance.sum(-1, keepdim=True).clamp_min(1)  # [B, n, 1]
+        push = torch.where(stance, -load, 0.0)  # z component of f on each leg
+        jac = leg_jacobian(q, side=self._sides, spec=self.spec)  # [B, n, 4, 3, 3]
+        q = q + jac[..., 2, :] * push[..., None] / self.kp
+        return q.reshape(self.num_envs, self.n_robots, 12)
+
+
+def _com_offset(model, pose: torch.Tensor) -> float:
+    """Forward offset (m, trunk frame) of robot 0's own centre of mass from its trunk
+    centre, legs in ``pose``; the platform and what it carries are left out."""
+    data = mujoco.MjData(model)
+    for j, name in enumerate(joint_names("robot0")):
+        data.qpos[model.joint(name).qposadr[0]] = float(pose[j])
+    mujoco.mj_kinematics(model, data)
+    trunk = model.body("robot0").id
+    platform = model.body("robot0_platform").id
+    mass, moment = 0.0, np.zeros(3)
+    for b in range(model.nbody):
+        chain, ours = b, False
+        while chain != 0:
+            if chain == platform:
+                break
+            if chain == trunk:
+                ours = True
+                break
+            chain = model.body_parentid[chain]
+        if ours:
+            mass += model.body_mass[b]
+            moment += model.body_mass[b] * data.xipos[b]
+    offset = moment / mass - data.xpos[trunk]
+    return float(data.xmat[trunk].reshape(3, 3)[:, 0] @ offset)
