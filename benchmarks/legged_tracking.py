@@ -23,10 +23,23 @@ achieved minus commanded.
 3. **Falls** in ``--episodes`` random-command team episodes of 200 steps (rod-consistent
    commands, the kind drawn per segment), and in as many with disagreeing commands.
 
+``--fit-planar`` fits the planar stand-in (:class:`~torchrl_collab.envs.controllers.
+TrackingLag`): per axis, the time constant of a first-order lag whose step-mean response
+matches the team's step response best, and the noise (standard deviation of the achieved
+command about its mean once settled).
+
+``--calibrate`` instead fits the trot's open-loop map (calibration and integral off):
+per axis, the achieved command against the commanded one over the bounds, as
+``achieved = gain * command + offset``; these are the defaults of
+:class:`~torchrl_collab.envs.gait.Go2GaitController`'s ``calibration_gain`` and
+``calibration_offset``.
+
 Usage::
 
     python benchmarks/legged_tracking.py                       # writes docs/results/
     python benchmarks/legged_tracking.py --episodes 1000 --envs 300 --json out.json
+    python benchmarks/legged_tracking.py --calibrate
+    python benchmarks/legged_tracking.py --fit-planar
 """
 
 from __future__ import annotations
@@ -39,7 +52,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_collab.envs import TeamSpec, TransportEnv
+from torchrl_collab.envs import Go2GaitController, TeamSpec, TransportEnv
 from torchrl_collab.envs.scenes import Region, TransportScene
 
 #: An arena with nothing in it: the team never arrives (destination far away).
@@ -205,6 +218,52 @@ def fall_episodes(kind: str, *, episodes: int, num_envs: int, seed: int, threads
             "seconds": time.perf_counter() - start}
 
 
+def calibrate(*, threads: int, levels: int = 5, steps: int = 20) -> dict:
+    """Open-loop fit of ``achieved = gain * command + offset`` per axis (one robot)."""
+    bounds = torch.as_tensor(TeamSpec().robot.command_bounds, dtype=torch.float32)
+    grid = torch.linspace(-1, 1, levels)
+    command = torch.zeros(3 * levels, 1, 3)
+    for axis in range(3):
+        command[axis * levels:(axis + 1) * levels, 0, axis] = grid * bounds[axis]
+    raw = Go2GaitController(calibration_gain=(1.0, 1.0, 1.0),
+                            calibration_offset=(0.0, 0.0, 0.0), integral=0.0)
+    env = TransportEnv(OPEN, num_envs=3 * levels, robot="go2", seed=0, num_threads=threads,
+                       team=TeamSpec(n_robots=1), max_steps=10_000, controller=raw)
+    tracker = Tracker(env)
+    achieved = torch.stack([tracker.step(command)[0] for _ in range(steps)])[steps // 4:]
+    mean = achieved.mean(0)[:, 0]  # [3 * levels, 3]
+    fit = {}
+    for axis, name in enumerate(("vx", "vy", "yaw_rate")):
+        rows = slice(axis * levels, (axis + 1) * levels)
+        x, y = command[rows, 0, axis], mean[rows, axis]
+        design = torch.stack([x, torch.ones_like(x)], -1)
+        gain, offset = torch.linalg.lstsq(design, y[:, None]).solution[:, 0].tolist()
+        fit[name] = {"gain": gain, "offset": offset, "command": x.tolist(),
+                     "achieved": y.tolist()}
+    return fit
+
+
+def fit_planar(responses: dict, *, step_at: int = 4, dt: float = 0.175) -> dict:
+    """First-order lag and noise per axis from the team's step responses (see the module)."""
+    command = torch.tensor(responses["team"]["command"])  # [T, env, 3]
+    achieved = torch.tensor(responses["team"]["achieved"])
+    taus = torch.linspace(0.02, 0.6, 117)
+    k = torch.arange(command.shape[0] - step_at, dtype=torch.float32)
+    fit = {}
+    for axis, name in enumerate(("vx", "vy", "yaw_rate")):
+        target = float(command[-1, axis, axis])
+        seen = achieved[step_at:, axis, axis] / target
+        # the mean over step k of 1 - exp(-t / tau) after a step at t = 0
+        model = 1 - (taus[:, None] / dt) * (1 - torch.exp(-dt / taus[:, None])) \
+            * torch.exp(-k[None] * dt / taus[:, None])
+        settled = seen[-10:]
+        scaled = model * settled.mean()
+        best = int((scaled - seen).pow(2).sum(-1).argmin())
+        fit[name] = {"time_constant": float(taus[best]),
+                     "noise_std": float((achieved[-10:, axis, axis]).std())}
+    return fit
+
+
 def plot(responses: dict, path: Path) -> None:
     import matplotlib
 
@@ -240,8 +299,29 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default="docs/results/legged_tracking.json")
     parser.add_argument("--plot", default="docs/results/legged_tracking.png")
+    parser.add_argument("--calibrate", action="store_true",
+                        help="fit the open-loop command map instead (prints it)")
+    parser.add_argument("--fit-planar", action="store_true",
+                        help="fit the planar stand-in's lag and noise instead (prints it)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.fit_planar:
+        fit = fit_planar(step_responses(threads=args.threads))
+        for name, row in fit.items():
+            print(f"{name:>9}: time constant {row['time_constant']:.3f} s, "
+                  f"noise {row['noise_std']:.3f}")
+        taus = tuple(round(fit[k]["time_constant"], 2) for k in ("vx", "vy", "yaw_rate"))
+        noise = tuple(round(fit[k]["noise_std"], 2) for k in ("vx", "vy", "yaw_rate"))
+        print(f"TrackingLag(time_constants={taus}, noise_std={noise})")
+        return
+    if args.calibrate:
+        fit = calibrate(threads=args.threads)
+        for name, row in fit.items():
+            print(f"{name:>9}: achieved = {row['gain']:.3f} * command + {row['offset']:+.3f}")
+        gains = tuple(round(fit[k]["gain"], 2) for k in ("vx", "vy", "yaw_rate"))
+        offsets = tuple(round(fit[k]["offset"], 2) for k in ("vx", "vy", "yaw_rate"))
+        print(f"calibration_gain={gains}, calibration_offset={offsets}")
+        return
 
     results = {"rms": [], "falls": []}
     responses = step_responses(threads=args.threads)

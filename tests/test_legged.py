@@ -292,3 +292,50 @@ def test_policy_adapter_joint_order_and_bad_input(tmp_path):
         LocomotionPolicyController(_Constant(0.0), action_scale=[1.0, 2.0])
     with pytest.raises(FileNotFoundError, match="policy: no such file"):
         LocomotionPolicyController(tmp_path / "missing.pt")
+
+
+# ------------------------------------------------------------------ the planar stand-in
+def test_tracking_lag_filters_the_command_per_control_step():
+    from torchrl_collab.envs.controllers import PlanarVelocityController, TrackingLag
+
+    lag = TrackingLag(time_constants=(0.175, 0.35, 0.175), noise_std=(0.0, 0.0, 0.0))
+    controller = PlanarVelocityController(lag=lag)
+    env = TransportEnv(OPEN, num_envs=2, seed=0, num_threads=1, controller=controller)
+    td = env.reset()
+    command = torch.tensor([0.8, 0.4, 1.0]).expand(2, 2, 3).clone()
+    env.step(td.set(("agents", "action"), command))
+    # u_1 = (1 - e^{-dt/tau}) c: 1 - e^-1 of the command for tau = dt, 1 - e^-0.5 for 2 dt
+    ctrl = controller._ctrl.view(2, 2, 3).float()
+    expected = command * torch.tensor([1 - math.exp(-1), 1 - math.exp(-0.5), 1 - math.exp(-1)])
+    assert torch.allclose(ctrl, expected, atol=1e-5)
+
+
+def test_tracking_lag_randomises_per_env_at_reset_and_checks_its_input():
+    from torchrl_collab.envs.controllers import LEGGED_TRACKING, TrackingLag
+    from torchrl_collab.envs.controllers import PlanarVelocityController as Planar
+
+    controller = Planar(lag=LEGGED_TRACKING)
+    TransportEnv(OPEN, num_envs=8, seed=0, num_threads=1, controller=controller).reset()
+    alpha = controller._alpha
+    nominal = LEGGED_TRACKING.alphas(torch.ones(1), dt=0.175)
+    assert alpha.std(0).min() > 0  # differs between envs
+    low = LEGGED_TRACKING.alphas(torch.full((1,), 1 + LEGGED_TRACKING.randomize), dt=0.175)
+    high = LEGGED_TRACKING.alphas(torch.full((1,), 1 - LEGGED_TRACKING.randomize), dt=0.175)
+    assert bool(((alpha >= low - 1e-6) & (alpha <= high + 1e-6)).all())
+    assert not torch.allclose(alpha, nominal.expand_as(alpha))
+    with pytest.raises(ValueError, match="time_constants must be 3 numbers > 0"):
+        TrackingLag(time_constants=(0.1, 0.0, 0.1))
+    with pytest.raises(ValueError, match=r"randomize must be in \[0, 1\)"):
+        TrackingLag(randomize=1.0)
+
+
+def test_tracking_flag_builds_the_lagged_planar_team_and_refuses_legs():
+    from torchrl_collab.envs.controllers import LEGGED_TRACKING
+    from torchrl_collab.training import TrainConfig, build_env
+
+    env = build_env(TrainConfig(num_envs=2, tracking="legged"))
+    assert env.base_env.controller.lag == LEGGED_TRACKING and env.base_env.robot == "planar"
+    with pytest.raises(ValueError, match="--tracking legged"):
+        TrainConfig(robot="go2", tracking="legged")
+    with pytest.raises(ValueError, match="--tracking must be one of"):
+        TrainConfig(tracking="wheels")

@@ -13,6 +13,8 @@ inner loop in :meth:`advance` (for instance a PD policy every few substeps); see
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 
@@ -42,8 +44,54 @@ class LowLevelController:
         """Clear any inner state of envs ``ids``; the env calls it after placing them."""
 
 
+@dataclass(frozen=True)
+class TrackingLag:
+    """How a slower low level follows its command: a first-order lag and noise, per axis.
+
+    Applied to the command once per control step of ``dt``:
+    ``u_k = u_{k-1} + (1 - exp(-dt / tau)) (c_k - u_{k-1}) + noise``, with ``tau`` drawn
+    per env at every reset uniformly in ``time_constants * [1 - randomize, 1 + randomize]``
+    and the noise normal with ``noise_std``. The planar actuators then track ``u``.
+
+    :data:`LEGGED_TRACKING` holds the values fitted to the Go2 trot.
+
+    Examples:
+        >>> lag = TrackingLag(time_constants=(0.175, 0.175, 0.175))
+        >>> round(float(lag.alphas(torch.ones(3), dt=0.175)[0]), 4)   # 1 - e^-1
+        0.6321
+    """
+
+    time_constants: tuple[float, float, float] = (0.2, 0.15, 0.05)
+    noise_std: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    randomize: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if len(self.time_constants) != 3 or not all(t > 0 for t in self.time_constants):
+            raise ValueError(f"TrackingLag.time_constants must be 3 numbers > 0, "
+                             f"got {self.time_constants}")
+        if len(self.noise_std) != 3 or not all(s >= 0 for s in self.noise_std):
+            raise ValueError(f"TrackingLag.noise_std must be 3 numbers >= 0, got {self.noise_std}")
+        if not 0 <= self.randomize < 1:
+            raise ValueError(f"TrackingLag.randomize must be in [0, 1), got {self.randomize}")
+
+    def alphas(self, scale: torch.Tensor, *, dt: float) -> torch.Tensor:
+        """Filter coefficients ``1 - exp(-dt / (tau * scale))``, ``[..., 3]``."""
+        tau = torch.tensor(self.time_constants) * scale
+        return 1 - torch.exp(-dt / tau)
+
+
+#: The Go2 trot seen from a high-level policy (``benchmarks/legged_tracking.py --fit-planar``).
+LEGGED_TRACKING = TrackingLag(time_constants=(0.19, 0.08, 0.02), noise_std=(0.01, 0.01, 0.01),
+                              randomize=0.3)
+
+
 class PlanarVelocityController(LowLevelController):
     """Velocity actuators on the body axes with force limits.
+
+    With a :class:`TrackingLag` (``lag=LEGGED_TRACKING``, ``--tracking legged`` in the
+    recipes), the actuators track a lagged, noisy copy of the command instead, so that
+    a policy trained on planar bases learns commands that legs can follow.
 
     Args:
         linear_gain: velocity gain of the x and y actuators, N s/m. With a
@@ -51,16 +99,22 @@ class PlanarVelocityController(LowLevelController):
         yaw_gain: velocity gain of the yaw actuator, N m s/rad.
         max_force: force limit of each linear actuator, N.
         max_torque: torque limit of the yaw actuator, N m.
+        lag: an optional :class:`TrackingLag` between the command and the actuators.
+        control_dt: the env's control step, s (the lag's ``dt``).
     """
 
     def __init__(self, *, linear_gain: float = 300.0, yaw_gain: float = 15.0,
-                 max_force: float = 150.0, max_torque: float = 30.0):
+                 max_force: float = 150.0, max_torque: float = 30.0,
+                 lag: TrackingLag | None = None, control_dt: float = 0.175):
         for name, value in (("linear_gain", linear_gain), ("yaw_gain", yaw_gain),
                             ("max_force", max_force), ("max_torque", max_torque)):
             if not value > 0:
                 raise ValueError(f"PlanarVelocityController: {name} must be > 0, got {value}")
         self.linear_gain, self.yaw_gain = linear_gain, yaw_gain
         self.max_force, self.max_torque = max_force, max_torque
+        if not control_dt > 0:
+            raise ValueError(f"PlanarVelocityController: control_dt must be > 0, got {control_dt}")
+        self.lag, self.control_dt = lag, control_dt
         self._ctrl: torch.Tensor | None = None
 
     def add_actuators(self, root, body, *, prefix: str, robot) -> None:
@@ -81,8 +135,27 @@ class PlanarVelocityController(LowLevelController):
         ctrl = batch.bind("ctrl")
         self._ctrl = torch.from_numpy(ctrl[:, ids[0]: ids[0] + 3 * n_robots])
         self._shape = (ctrl.shape[0], n_robots, 3)
+        if self.lag is not None:
+            self._generator = torch.Generator().manual_seed(self.lag.seed)
+            self._lagged = torch.zeros(self._shape)
+            self._alpha = self.lag.alphas(torch.ones(1), dt=self.control_dt).expand(
+                self._shape).clone()
+            self._noise = torch.tensor(self.lag.noise_std)
+
+    def reset(self, ids: torch.Tensor) -> None:
+        if self.lag is None or not len(ids):
+            return
+        self._lagged[ids] = 0.0
+        r = self.lag.randomize
+        scale = 1 + r * (2 * torch.rand(len(ids), self._shape[1], 3, generator=self._generator)
+                         - 1)
+        self._alpha[ids] = self.lag.alphas(scale, dt=self.control_dt)
 
     def apply(self, commands: torch.Tensor) -> None:
+        if self.lag is not None:
+            noise = torch.randn(self._shape, generator=self._generator) * self._noise
+            self._lagged += self._alpha * (commands - self._lagged) + noise
+            commands = self._lagged
         # One copy into MuJoCo's live control rows (float32 -> float64).
         self._ctrl.copy_(commands.reshape(self._shape[0], -1))
 

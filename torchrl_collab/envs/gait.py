@@ -13,12 +13,10 @@ computes, in torch and for every leg of every robot of every env at once:
    Raibert point ``r + v_foot T_stance / 2 + k (v_measured - v_foot)`` on a smooth
    path (``s - sin(2 pi s) / 2 pi``) lifted by ``swing_height sin(pi s)``; its height is
    the stance height under the trunk, so the trunk is held level and at ``height``;
-3. analytic leg IK (:func:`~torchrl_collab.envs.go2.leg_ik`) to joint angles ``q``, plus,
-   for a stance leg, the deflection ``J(q)^T f / kp`` that makes the joint PD carry the
-   leg's share ``f = (0, 0, -m g / stance legs)`` of the robot's weight (without it every
-   loaded leg sags, and the sag of a backward knee walks the robot backwards); written to
+3. analytic leg IK (:func:`~torchrl_collab.envs.go2.leg_ik`) to joint angles, written to
    MuJoCo position actuators (joint PD, ``kp``/``kd``, the Go2's torque limits), which
-   MuJoCo applies at every substep in C.
+   MuJoCo applies at every substep in C; an integral of the height error extends the
+   legs against their sag under load.
 
 The clock carries over from one control step to the next, so the inner rate does not have
 to divide the env's control step. No per-env Python runs: one torch evaluation per tick
@@ -35,7 +33,7 @@ import numpy as np
 import torch
 
 from torchrl_collab.envs.controllers import LowLevelController
-from torchrl_collab.envs.go2 import GO2, Go2Spec, joint_names, leg_ik, leg_jacobian
+from torchrl_collab.envs.go2 import GO2, Go2Spec, joint_names, leg_ik
 from torchrl_collab.envs.legged import TRUNK_HEIGHT, quat_rotate_inverse, stance_pose
 
 #: Trot: the phase offset of each leg (FL, FR, RL, RR).
@@ -187,8 +185,8 @@ class Go2GaitController(JointPDController):
         max_stride: bound of a foot's offset from its nominal position, m.
         calibration_gain, calibration_offset: open loop, this trot on flat ground
             achieves ``gain * command + offset`` per axis (vx, vy, yaw rate): it walks
-            backwards at about 0.26 m/s when asked to stand and reaches 0.85 of a
-            forward command (fitted over commands in the bounds with
+            backwards at about 0.23 m/s when asked to stand and reaches 0.90 of a
+            forward and 0.83 of a sideways command (fitted over the bounds with
             ``python benchmarks/legged_tracking.py --calibrate``); the gait executes
             ``(command - offset) / gain``.
         integral: gain (1/s) of the integral of the (low-passed) velocity error that
@@ -215,8 +213,8 @@ class Go2GaitController(JointPDController):
     def __init__(self, *, spec: Go2Spec = GO2, period: float = 0.175, duty: float = 0.5,
                  swing_height: float = 0.06, height: float = TRUNK_HEIGHT,
                  feedback: float = 0.08, max_stride: float = 0.16,
-                 calibration_gain: tuple[float, float, float] = (0.85, 0.96, 1.0),
-                 calibration_offset: tuple[float, float, float] = (-0.26, 0.0, 0.0),
+                 calibration_gain: tuple[float, float, float] = (0.9, 0.83, 1.0),
+                 calibration_offset: tuple[float, float, float] = (-0.23, 0.0, 0.0),
                  integral: float = 0.25, max_correction: float = 0.3,
                  height_integral: float = 2.0,
                  heading_gain: float = 1.0, kp: float = 120.0,
@@ -271,8 +269,6 @@ class Go2GaitController(JointPDController):
         self._nominal = self._hip_footholds + torch.tensor([_com_offset(model, self.stance()[0]),
                                                             0.0])
         self._turn = torch.stack([-self._nominal[:, 1], self._nominal[:, 0]], -1)
-        # what one robot carries: its own mass and its share of the payload
-        self._weight = float(model.body_mass.sum()) / n_robots * float(-model.opt.gravity[2])
         self._phase = torch.zeros(B, n_robots)
         self._anchor = self._nominal.expand(B, n_robots, 4, 2).clone()
         self._target = self._anchor.clone()
@@ -353,11 +349,6 @@ class Go2GaitController(JointPDController):
         foot_trunk = torch.cat([xy, z], -1)  # trunk frame: stiff stance legs hold it level
         foot_hip = foot_trunk - self._hips
         q = leg_ik(foot_hip, side=self._sides, spec=self.spec)  # [B, n, 4, 3]
-        # weight compensation: torque J^T f of a stance foot pushing down, as a target offset
-        load = self._weight / stance.sum(-1, keepdim=True).clamp_min(1)  # [B, n, 1]
-        push = torch.where(stance, -load, 0.0)  # z component of f on each leg
-        jac = leg_jacobian(q, side=self._sides, spec=self.spec)  # [B, n, 4, 3, 3]
-        q = q + jac[..., 2, :] * push[..., None] / self.kp
         return q.reshape(self.num_envs, self.n_robots, 12)
 
 

@@ -124,30 +124,6 @@ def leg_fk(q: torch.Tensor, *, side: torch.Tensor, spec: Go2Spec = GO2) -> torch
     return torch.stack([x, y, z], -1)
 
 
-def leg_jacobian(q: torch.Tensor, *, side: torch.Tensor, spec: Go2Spec = GO2) -> torch.Tensor:
-    """``d foot / d q`` of :func:`leg_fk` (hip frame), ``[..., 3, 3]`` (rows x, y, z).
-
-    Differentiating the formulas of :func:`leg_fk`, with ``z'`` the in-plane height:
-    ``d/dq1 = (0, -d sin q1 - z' cos q1, d cos q1 - z' sin q1)``; for ``q2`` and ``q3``,
-    ``dx = -l1 cos q2 - l2 cos(q2+q3)`` (resp. ``-l2 cos(q2+q3)``) and
-    ``dz' = l1 sin q2 + l2 sin(q2+q3)`` (resp. ``l2 sin(q2+q3)``), turned by the hip:
-    ``(dx, -dz' sin q1, dz' cos q1)``.
-    """
-    q1, q2, q3 = q.unbind(-1)
-    l1, l2 = spec.thigh_length, spec.calf_length
-    d = side * spec.thigh_offset
-    s1, c1 = torch.sin(q1), torch.cos(q1)
-    s2, c2 = torch.sin(q2), torch.cos(q2)
-    s23, c23 = torch.sin(q2 + q3), torch.cos(q2 + q3)
-    zp = -l1 * c2 - l2 * c23
-    zero = torch.zeros_like(q1)
-    col1 = torch.stack([zero, -d * s1 - zp * c1, d * c1 - zp * s1], -1)
-    dzp2, dzp3 = l1 * s2 + l2 * s23, l2 * s23
-    col2 = torch.stack([-l1 * c2 - l2 * c23, -dzp2 * s1, dzp2 * c1], -1)
-    col3 = torch.stack([-l2 * c23, -dzp3 * s1, dzp3 * c1], -1)
-    return torch.stack([col1, col2, col3], -1)
-
-
 def leg_ik(foot: torch.Tensor, *, side: torch.Tensor, spec: Go2Spec = GO2) -> torch.Tensor:
     """Joint angles ``(hip, thigh, calf)`` that put the foot centre at ``foot`` (hip frame).
 
@@ -174,15 +150,16 @@ def add_go2(body, *, prefix: str, spec: Go2Spec = GO2, team_bit: int, obstacle_b
             floor_bit: int, rgba=(0.2, 0.4, 0.8, 1)) -> None:
     """Add a Go2's trunk geom and legs to ``body`` (a PyMJCF body with a free joint).
 
-    Collision bits: every part collides with obstacles; the feet and the trunk also
-    with the floor (the trunk only in a fall), so the broad phase pairs few geoms. Joints carry the rotor's armature and a little damping;
+    Collision bits: every part collides with obstacles, and only the feet with the
+    floor (a trunk low enough to touch it is a fall, which ends the episode), so the
+    broad phase pairs few geoms. Joints carry the rotor's armature and a little damping;
     the actuators are the controller's (it adds them through ``add_actuators``).
     """
     lx, ly, lz = (s / 2 for s in spec.trunk_size)
     body.add("inertial", pos=[0, 0, 0], mass=spec.trunk_mass,
              diaginertia=list(spec.trunk_inertia))
     body.add("geom", name=f"{prefix}_trunk", type="box", size=[lx, ly, lz], mass=0,
-             contype=team_bit, conaffinity=obstacle_bit | floor_bit, rgba=list(rgba))
+             contype=team_bit, conaffinity=obstacle_bit, rgba=list(rgba))
     hips, sides, ranges = spec.hip_positions(), spec.sides(), spec.joint_ranges()
     leg_collide = dict(contype=team_bit, conaffinity=obstacle_bit)
     ground_collide = dict(contype=team_bit, conaffinity=obstacle_bit | floor_bit)

@@ -11,6 +11,7 @@ from torchrl.envs import TransformedEnv
 
 from torchrl_collab.allocation import BudgetAllocator, EIAllocator, UniformAllocator
 from torchrl_collab.envs import make_env
+from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
 from torchrl_collab.modules import make_agent_actors, make_critic
 from torchrl_collab.objectives import (
     MACPOUpdate,
@@ -31,9 +32,12 @@ def build_env(config: TrainConfig, *, num_envs: int | None = None,
     """The training env: :func:`make_env` on ``config.scene``, with the cost penalty if the
     method is reward-only."""
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
+    extra = {}
+    if config.tracking == "legged":  # planar bases that follow commands as the Go2 does
+        extra["controller"] = PlanarVelocityController(lag=LEGGED_TRACKING)
     return make_env(config.scene, num_envs=num_envs or config.num_envs,
                     seed=config.seed if seed is None else seed, cost_penalty=penalty,
-                    num_threads=config.num_threads or None, robot=config.robot)
+                    num_threads=config.num_threads or None, robot=config.robot, **extra)
 
 
 def build_policy_and_update(config: TrainConfig, env):

@@ -42,6 +42,9 @@ class TrainConfig:
     scene: str = field(default="gate", metadata={"help": f"one of {SCENE_NAMES}"})
     robot: str = field(default="planar", metadata={
         "help": f"one of {ROBOT_NAMES}: planar velocity bases or Go2 quadrupeds on legs"})
+    tracking: str = field(default="ideal", metadata={
+        "help": "planar bases: 'ideal' (track within 0.05 s) or 'legged' (the Go2 trot's "
+                "fitted lag and noise, randomised, so the policy learns commands legs follow)"})
     init_from: str = field(default="", metadata={
         "help": "start from the networks (and multipliers) of this checkpoint.pt, "
                 "e.g. a planar run to fine-tune on --robot go2"})
@@ -96,7 +99,7 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field and its allowed values."""
         choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS,
-                   "robot": ROBOT_NAMES,
+                   "robot": ROBOT_NAMES, "tracking": ("ideal", "legged"),
                    "budget_horizon": ("episode", "discounted")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -124,6 +127,10 @@ class TrainConfig:
                 raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.min_share < 0.5:
             raise ValueError(f"--min-share must be in [0, 0.5), got {self.min_share}")
+        if self.tracking == "legged" and self.robot != "planar":
+            raise ValueError("--tracking legged makes planar bases follow commands as legs "
+                             f"do; with --robot {self.robot} the legs are simulated, use "
+                             "--tracking ideal")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"--hidden must be one or more sizes >= 1, got {self.hidden}")
 
