@@ -8,7 +8,13 @@ Safe Reinforcement Learning". Each iteration (see ``Trainer.iteration``):
 3. the EI allocator observes ``F = w1 J_R - w2 J_C`` for the previous split and
    proposes the next one; budgets ``c_i = share_i * (u - J_C)``;
 4. agents in a random order, each with the factor of those before it, maximise
-   ``A_R - lambda_i A_C`` (clipped); ``lambda_i <- max(0, lambda_i + alpha (L_C^i - c_i))``;
+   ``(A_R - lambda_i A_C) / (1 + lambda_i)`` (clipped); then each multiplier moves with
+   its agent's per-step cost surrogate ``L_C^i`` against the per-step budget ``c_i / H``:
+   ``lambda_i <- clamp(lambda_i + clamp(alpha (L_C^i - c_i / H), -s, s), 0, lambda_max)``
+   with ``alpha`` ``--lagrangian-lr``, the bounded step ``s`` ``--lagrangian-max-step``
+   (0: unbounded, the paper's update) and the cap ``lambda_max`` ``--lagrangian-max``;
+   ``H = (1 - gamma^L) / (1 - gamma)`` at the batch's mean episode length ``L``
+   (``--budget-horizon discounted``, or no episode ended: ``H = 1 / (1 - gamma)``);
    then both critics.
 
     python recipes/gate_safe_happo.py                     # the defaults solve the gate

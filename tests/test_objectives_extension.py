@@ -157,7 +157,7 @@ def test_hybrid_advantage_subtracts_every_constraint_and_rescales_by_their_sum()
     assert out["lagrange_multiplier"].item() == 0.5
     assert out["lagrange_multiplier_spacing"].item() == 2.0
     assert out["budget"].item() == 3.0 and out["budget_spacing"].item() == 1.0
-    # the unit conversion is per constraint: (1 - gamma) * that constraint's budget
+    # the unit conversion is per constraint: c / H, no episode length: H = 1 / (1 - gamma)
     assert out["budget_per_step"].item() == pytest.approx(0.03)
     assert out["budget_per_step_spacing"].item() == pytest.approx(0.01)
     assert set(loss.out_keys) <= set(out.keys())

@@ -13,7 +13,8 @@ budgets of constraint ``k`` sum to ``d_k = u_k - J_{C_k}``) and multiplier
     A = \frac{\hat A_R - \sum_k \lambda_{i,k} \hat A_{C_k}}{1 + \sum_k \lambda_{i,k}},
 
 and each ``lambda_{i,k}`` moves with its own residual
-``L_{C_k}^i - (1 - gamma) c_{i,k}`` (see
+``L_{C_k}^i - c_{i,k} / H``, ``H`` the budget horizon (``(1 - gamma^L) / (1 - gamma)``
+at the mean episode length ``L``, ``1 / (1 - gamma)`` for endless episodes; see
 :mod:`torchrl_collab.objectives.lagrangian` for the units, which are the same
 for every constraint).
 

@@ -65,8 +65,9 @@ class HAPPOLoss(ClipPPOLoss):
 
     (``hat``: standardised) with ``lambda_i >= 0`` the agent's own multiplier,
     updated after the agent's epochs by :meth:`update_multiplier` with the
-    agent's cost surrogate against its budget ``c_i`` (see
-    :mod:`torchrl_collab.objectives.lagrangian` for the units). The
+    agent's cost surrogate ``L_C^i`` against its per-step budget ``c_i / H``
+    (residual ``L_C^i - c_i / H``; see :mod:`torchrl_collab.objectives.lagrangian`
+    for the units). The
     ``1 / (1 + lambda)`` rescaling (``rescale_advantage``) is a positive
     factor, so it leaves the maximiser of the Lagrangian for a given lambda
     unchanged; it keeps the advantage scale, hence the step size and the
@@ -143,7 +144,9 @@ class HAPPOLoss(ClipPPOLoss):
         >>> data["factor"] = torch.ones(16, 1)
         >>> out = loss(data)
         >>> (out["loss_objective"] + out["loss_entropy"]).backward()
-        >>> lam = loss.update_multiplier(torch.tensor(0.3))  # L_C above (1 - gamma) * 5
+        >>> loss.budget_per_step  # c_i / H; no episode length given: H = 1 / (1 - gamma) = 100
+        tensor(0.0500)
+        >>> lam = loss.update_multiplier(torch.tensor(0.3))  # 0 + 1.0 * (0.3 - 0.05)
         >>> round(lam.item(), 4)
         0.25
 
@@ -330,8 +333,10 @@ class HAPPOLoss(ClipPPOLoss):
 
         With ``extra_costs``: one budget per constraint, a ``[n_constraints]``
         tensor (order of :attr:`constraint_names`) or ``{name: budget}``.
-        ``episode_length`` (mean steps per episode, ``None``: infinite) sets the
-        per-step conversion, see :func:`~torchrl_collab.objectives.effective_horizon`.
+        ``episode_length`` ``L`` (mean steps per episode, ``None``: endless) sets
+        the horizon ``H`` of the per-step bound ``c_i / H``:
+        ``H = (1 - gamma^L) / (1 - gamma)``, or ``1 / (1 - gamma)`` for ``None``
+        (:func:`~torchrl_collab.objectives.effective_horizon`).
         """
         self.episode_length = episode_length
         budget = self._per_constraint(budget, "budget")
@@ -343,19 +348,43 @@ class HAPPOLoss(ClipPPOLoss):
 
     @property
     def budget_per_step(self) -> torch.Tensor:
-        """``budget / H``: the bound on the per-step cost surrogate (``H = 1/(1-gamma)`` for
-        endless episodes)."""
+        """``c_i / H``, the bound on the per-step cost surrogate, with ``H`` the horizon of
+        :meth:`set_budget` (``(1 - gamma^L) / (1 - gamma)``; ``1 / (1 - gamma)`` for endless
+        episodes)."""
         return episode_to_step_budget(self.budget, self.gamma, self.episode_length)
 
     def update_multiplier(self, cost_surrogate_value: torch.Tensor) -> torch.Tensor:
-        """``lambda_i <- clamp(lambda_i + alpha (L_C^i - (1 - gamma) c_i), 0, max)``; returns it."""
+        """Move ``lambda_i`` with the residual ``L_C^i - c_i / H``; returns the new value.
+
+        ``lambda_i <- clamp(lambda_i + clamp(alpha (L_C^i - c_i / H), -s, s), 0, lambda_max)``
+        with ``alpha = multiplier_lr``, ``s = multiplier_max_step`` (no bound if
+        ``None``), ``lambda_max = multiplier_max`` (no cap if ``None``) and ``c_i / H``
+        :attr:`budget_per_step`. A non-finite ``L_C^i`` leaves ``lambda_i`` unchanged.
+
+        Example:
+            >>> from torchrl_collab.modules import make_actor
+            >>> loss = HAPPOLoss(make_actor(4, 2), lagrangian=True, gamma=0.99,
+            ...                  multiplier_lr=3.0, multiplier_max_step=0.05)
+            >>> loss.set_budget(5.0, episode_length=30)  # H = (1 - 0.99^30) / 0.01 = 26.03
+            >>> round(loss.budget_per_step.item(), 4)
+            0.1921
+            >>> round(loss.update_multiplier(torch.tensor(0.2)).item(), 4)  # 3 * (0.2 - 0.1921)
+            0.0237
+            >>> round(loss.update_multiplier(torch.tensor(0.5)).item(), 4)  # 0.92, bounded: + 0.05
+            0.0737
+            >>> round(loss.update_multiplier(torch.tensor(0.0)).item(), 4)  # -0.58, bounded: - 0.05
+            0.0237
+            >>> loss.update_multiplier(torch.tensor(-1.0)).item()  # - 0.05, projected onto >= 0
+            0.0
+        """
         return self.multiplier.update(cost_surrogate_value - self.budget_per_step)
 
     def update_multipliers(self, cost_surrogates) -> torch.Tensor:
         """Move every constraint's multiplier with its own residual; returns them all.
 
-        ``lambda_{i,k} <- clamp(lambda_{i,k} + alpha (L_{C_k}^i - (1 - gamma) c_{i,k}), 0,
-        max)``, with ``cost_surrogates`` the per-step ``L_{C_k}^i``, a
+        ``lambda_{i,k} <- clamp(lambda_{i,k} + clamp(alpha (L_{C_k}^i - c_{i,k} / H), -s, s),
+        0, lambda_max)`` (the rule of :meth:`update_multiplier`, one horizon ``H`` for
+        every constraint), with ``cost_surrogates`` the per-step ``L_{C_k}^i``, a
         ``[n_constraints]`` tensor (order of :attr:`constraint_names`) or
         ``{name: L}``. Returns ``[n_constraints]``.
         """

@@ -16,34 +16,46 @@ performance-difference lemma (Kakade & Langford, 2002) links the two:
 with :math:`d^{\pi}(s) = (1-\gamma)\sum_t \gamma^t P(s_t = s \mid \pi)` the
 *normalised* discounted state distribution; hence the :math:`1/(1-\gamma)`.
 The trust-region surrogate replaces :math:`d^{\pi'}` by :math:`d^{\pi}` and
-the action expectation by an importance ratio, so
+the action expectation by an importance ratio, so, for endless episodes,
 
 .. math::
 
     J_C(\pi') \le u
-    \iff \mathbb{E}_{s \sim d^\pi, a \sim \pi}[r\,A_C] \le (1-\gamma)(u - J_C(\pi))
-    = (1-\gamma)\, d .
+    \iff \mathbb{E}_{s \sim d^\pi, a \sim \pi}[r\,A_C] \le \frac{u - J_C(\pi)}{H}
+    = \frac{d}{H}, \qquad H = \frac{1}{1-\gamma} .
 
 Episodes that end
 -----------------
 In an episodic task (the transport episodes end at arrival, after about 30
 steps, or at the 200-step limit) the sum runs over the episode only, and the
 batch samples its steps uniformly rather than by discounted weight. The batch
-average ``E[r A_C]`` times the expected discounted episode length
-``H = E[(1 - gamma^L) / (1 - gamma)]`` estimates ``J_C(pi') - J_C(pi)``, so the
-per-step budget is ``c_i / H`` (:func:`effective_horizon`); ``H = 1 / (1 - gamma)``
-only when episodes never end. With ``L = 30`` and ``gamma = 0.99`` that is
-``c_i / 26`` instead of ``c_i / 100``: the infinite-horizon conversion (the one
-SafePO uses) would make the budget four times too small next to the surrogate,
-and the constraint nearly blind to the level of ``J_C``.
+average ``E[r A_C]`` times the expected discounted episode length estimates
+``J_C(pi') - J_C(pi)``; the code takes that length at the mean episode length
+``L``, ``H = (1 - gamma^L) / (1 - gamma)`` (:func:`effective_horizon`), so the
+per-step budget is ``c_i / H``; ``H = 1 / (1 - gamma)`` when episodes never end.
+With ``L = 30`` and ``gamma = 0.99`` that is ``c_i / 26`` instead of
+``c_i / 100``: the infinite-horizon conversion (the one SafePO uses) would make
+the budget four times too small next to the surrogate, and the constraint
+nearly blind to the level of ``J_C``.
 :class:`~torchrl_collab.objectives.SequentialUpdate` estimates ``L`` from each
-batch (samples per episode end).
+batch (valid samples per episode end; ``H = 1 / (1 - gamma)`` when no episode
+ended or with ``budget_horizon="discounted"``).
 
 With :math:`\sum_i c_i = d`, agent ``i``'s constraint is
-:math:`L_C^i \le (1-\gamma)\,c_i` and its multiplier moves with the residual
-:math:`L_C^i - (1-\gamma)\,c_i` (SafePO writes the joint version as
-:math:`(J_C - u)(1-\gamma) + \mathbb{E}[r A_C]`). :func:`episode_to_step_budget`
-is that conversion.
+:math:`L_C^i \le c_i / H` and its multiplier moves with the residual
+:math:`L_C^i - c_i / H`: :class:`LagrangeMultiplier` applies
+``lambda_i <- clamp(lambda_i + clamp(alpha (L_C^i - c_i / H), -s, s), 0, lambda_max)``
+(step bound ``s`` and cap ``lambda_max`` optional). With ``H = 1 / (1 - gamma)``
+the residual is SafePO's joint :math:`(J_C - u)(1-\gamma) + \mathbb{E}[r A_C]`
+split per agent. :func:`episode_to_step_budget` is the conversion ``c_i / H``.
+
+Example:
+    >>> H = effective_horizon(0.99, episode_length=30)
+    >>> round(H, 2), round(episode_to_step_budget(5.0, 0.99, 30), 4), round(5.0 / H, 4)
+    (26.03, 0.1921, 0.1921)
+    >>> m = LagrangeMultiplier(lr=3.0, max_step=0.05, max_value=1.0)
+    >>> round(m.update(torch.tensor(0.2) - 5.0 / H).item(), 4)  # alpha (L_C - c / H) = 0.0237
+    0.0237
 
 Cost surrogate
 --------------
@@ -156,9 +168,10 @@ def cost_surrogate(
 class LagrangeMultiplier(nn.Module):
     """A multiplier ``lambda >= 0`` moved by projected dual ascent.
 
-    ``update(residual)`` applies ``lambda <- clamp(lambda + lr * residual, 0,
-    max_value)``, the paper's update (eq. ``lambda^{i+1} = lambda^i +
-    alpha (L_C - c)``) projected onto the feasible set. The value is a
+    ``update(residual)`` applies ``lambda <- clamp(lambda + clamp(lr * residual,
+    -max_step, max_step), 0, max_value)``: with ``max_step=None`` the paper's
+    update (eq. ``lambda^{i+1} = lambda^i + alpha (L_C - c)``, ``c`` the
+    per-step budget ``c_i / H``) projected onto the feasible set. The value is a
     buffer, not an ``nn.Parameter``: it is moved by this rule once per
     iteration, never by an optimiser (SafePO's Adam-on-lambda is the
     unstable variant its users report oscillating), and it stays out of
@@ -168,9 +181,10 @@ class LagrangeMultiplier(nn.Module):
     Keyword Args:
         init (float): initial value, ``>= 0``. Defaults to ``0.0``.
         lr (float): the dual step size ``alpha``, ``>= 0``. Defaults to ``1.0``
-            (the residual is per-step, ``(1 - gamma)`` times an episode-units
-            gap, so ``alpha ~ 1`` moves ``lambda`` by about ``0.1`` per
-            iteration for a gap of 10 discounted cost units at gamma 0.99).
+            (the residual is per-step, an episode-units gap divided by ``H``,
+            so ``alpha ~ 1`` moves ``lambda`` by about ``0.1`` per iteration
+            for a gap of 10 cost units at ``H = 100``: gamma 0.99, endless
+            episodes).
         max_value (float, optional): optional cap against wind-up while the
             constraint is infeasible. Defaults to ``None`` (no cap).
         max_step (float, optional): bound on ``|lr * residual|`` per update.
