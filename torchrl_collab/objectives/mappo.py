@@ -29,6 +29,7 @@ def make_mappo_modules(
     state_key: NestedKey = "state",
     num_cells: Sequence[int] = (128, 128),
     activation_class: type[nn.Module] = nn.ReLU,
+    init_scale: float = 0.5,
 ) -> tuple[ProbabilisticTensorDictSequential, TensorDictModule]:
     """A shared-parameter actor and a per-agent-broadcast centralised critic, for MAPPOUpdate.
 
@@ -36,7 +37,8 @@ def make_mappo_modules(
     network as the HAPPO actors, one set of parameters for all agents); the
     critic is ``V(state)`` written at ``(group, "state_value")``
     ``[*B, n_agents, 1]``, the layout :class:`~torchrl.objectives.multiagent.MAPPOLoss`
-    and :class:`~torchrl.objectives.value.MultiAgentGAE` expect.
+    and :class:`~torchrl.objectives.value.MultiAgentGAE` expect. ``init_scale`` is the
+    actor's initial standard deviation, as in :func:`~torchrl_collab.modules.make_actor`.
     """
     if env is not None:
         observation_spec = _unbatched(env, "full_observation_spec")
@@ -54,6 +56,7 @@ def make_mappo_modules(
         group=g,
         num_cells=num_cells,
         activation_class=activation_class,
+        init_scale=init_scale,
     )
     critic = make_critic(
         state_dim=state_dim,

@@ -7,6 +7,8 @@ be turned back into a policy from its saved config alone.
 
 from __future__ import annotations
 
+import math
+
 from torchrl.envs import TransformedEnv
 
 from torchrl_collab.allocation import BudgetAllocator, EIAllocator, UniformAllocator
@@ -42,10 +44,11 @@ def build_policy_and_update(config: TrainConfig, env):
                   clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coeff,
                   gamma=config.gamma, lmbda=config.gae_lambda,
                   max_grad_norm=config.max_grad_norm, seed=config.seed)
+    init_scale = math.exp(config.init_log_std)  # the actors' initial std
     if config.method == "mappo":
-        actor, critic = make_mappo_modules(env, num_cells=config.hidden)
+        actor, critic = make_mappo_modules(env, num_cells=config.hidden, init_scale=init_scale)
         return actor, MAPPOUpdate(actor, critic, lr=config.actor_lr, **common)
-    policy = make_agent_actors(env, num_cells=config.hidden)
+    policy = make_agent_actors(env, num_cells=config.hidden, init_scale=init_scale)
     reward_critic = make_critic(env, num_cells=config.hidden)
     constrained = config.method in ALLOCATORS
     cost_critic = make_critic(env, value_key="cost_value", num_cells=config.hidden) \

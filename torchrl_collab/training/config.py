@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +46,9 @@ class TrainConfig:
     seed: int = 0
     run_dir: str = field(default="", metadata={"help": "default: runs/<method>_<scene>_s<seed>"})
     resume: str = field(default="", metadata={"help": "continue the run in this directory"})
-    device: str = field(default="cpu", metadata={"help": "device of the networks"})
+    device: str = field(default="cpu", metadata={
+        "help": "device of the networks; only 'cpu' so far (the update builds its tensors on "
+                "the CPU)"})
     num_threads: int = field(default=0, metadata={"help": "MuJoCo threads (0: all CPUs)"})
     logger: str = field(default="csv", metadata={"help": f"one of {LOGGERS}"})
     eval_trials: int = field(default=100, metadata={"help": "trials of the final evaluation"})
@@ -81,7 +84,8 @@ class TrainConfig:
     gae_lambda: float = 0.95
     max_grad_norm: float = 10.0
     hidden: tuple[int, ...] = (128, 128)
-    init_log_std: float = -0.5
+    init_log_std: float = field(default=math.log(0.5), metadata={
+        "help": "log of the actors' initial standard deviation (log 0.5: std 0.5)"})
     target_kl: float = field(default=0.01, metadata={"help": "MACPO's KL bound"})
 
     def __post_init__(self):
@@ -95,6 +99,9 @@ class TrainConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{_flag(name)} must be one of {list(allowed)}, "
                                  f"got {getattr(self, name)!r}")
+        if self.device != "cpu":
+            raise ValueError(f"--device must be 'cpu' (networks and updates on other devices "
+                             f"are not supported yet), got {self.device!r}")
         positive_int = ("total_frames", "num_envs", "rollout_steps", "eval_trials",
                         "allocator_window", "epochs", "minibatches")
         for name in positive_int:
@@ -117,6 +124,8 @@ class TrainConfig:
                 raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.min_share < 0.5:
             raise ValueError(f"--min-share must be in [0, 0.5), got {self.min_share}")
+        if not math.isfinite(self.init_log_std):
+            raise ValueError(f"--init-log-std must be a finite number, got {self.init_log_std}")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"--hidden must be one or more sizes >= 1, got {self.hidden}")
 
