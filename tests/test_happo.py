@@ -48,6 +48,13 @@ def test_one_agent_no_lagrangian_equals_clip_ppo(normalize):
     assert 0.0 < out["clip_fraction"].item() < 1.0  # the data exercises the clip
     for g, g_ref in zip(grads(ours, out), grads(ref, out_ref), strict=True):
         torch.testing.assert_close(g, g_ref)
+    # the ratio HAPPOLoss recomputes (for L_C) is the one ClipPPOLoss clips
+    ratio = ours.ratio(td)
+    assert ratio.shape == (64, 1) and not ratio.requires_grad
+    torch.testing.assert_close(ratio.mean(), out_ref["mean_ratio"])
+    torch.testing.assert_close(ratio.max(), out_ref["max_ratio"])
+    # TorchRL's own standardisation stays off: HAPPOLoss standardises before the factor
+    assert ours.normalize_advantage is False and ours.standardize_advantage is normalize
     # a unit factor changes nothing
     td["factor"] = torch.ones(64, 1)
     torch.testing.assert_close(ours(td)["loss_objective"], out_ref["loss_objective"])
@@ -95,6 +102,11 @@ def test_lagrangian_hybrid_advantage(rescale):
     assert out["budget"].item() == 3.0
     assert out["budget_per_step"].item() == pytest.approx(0.03)
     assert not out["cost_surrogate"].requires_grad and math.isfinite(out["cost_surrogate"].item())
+    # L_C = E[(r - 1) A_C] (marginal, no factor) with r from the actor's log-probabilities
+    with torch.no_grad():
+        log_ratio = actor.get_dist(td).log_prob(td["action"]) - td["action_log_prob"]
+        expected = ((log_ratio.exp().unsqueeze(-1) - 1) * td["cost_advantage"]).mean()
+    torch.testing.assert_close(out["cost_surrogate"], expected)
     for key, value in out.items():
         if not key.startswith("loss_"):
             assert not value.requires_grad, key
@@ -211,3 +223,16 @@ def test_multiplier_step_bound_limits_both_directions():
     assert m.value.item() == pytest.approx(2.0)  # the cap still holds
     with pytest.raises(ValueError, match="multiplier_max_step"):
         LagrangeMultiplier(max_step=-1.0)
+
+
+def test_no_private_torchrl_method_is_overridden():
+    # HAPPOLoss builds on ClipPPOLoss's public surface only (forward, in_keys / out_keys,
+    # set_keys, loss_mask_key, get_dist): a TorchRL upgrade that renames or changes a
+    # private hook (_log_weight, _set_in_keys, _maybe_normalize_advantage...) cannot
+    # silently change it. _AcceptedKeys is TorchRL's documented way to add keys.
+    overridden = [
+        name for name, value in vars(HAPPOLoss).items()
+        if name.startswith("_") and not name.startswith("__") and hasattr(ClipPPOLoss, name)
+        and (callable(value) or isinstance(value, property)) and name != "_AcceptedKeys"
+    ]
+    assert overridden == []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -10,7 +11,7 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 from torch import nn
-from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives import AUTO_LOSS_MASK_KEYS, ClipPPOLoss
 
 from torchrl_collab.objectives._utils import (
     check_positive,
@@ -51,7 +52,12 @@ class HAPPOLoss(ClipPPOLoss):
     their new-to-old ratios (detached, never clipped; ``M = 1`` for the
     first). As ``M > 0``, this is :class:`~torchrl.objectives.ClipPPOLoss` run
     on the advantage ``M * A``, which is how it is computed: everything else
-    (ratio, clipping, entropy, masks, reductions, diagnostics) is TorchRL's.
+    (ratio, clipping, entropy, masks, reductions, diagnostics) is TorchRL's,
+    through its public surface only: the advantage is standardised and
+    factor-weighted here and handed to ``ClipPPOLoss.forward`` with TorchRL's
+    own standardisation off, and the per-sample ratio the cost surrogate needs
+    is recomputed from the actor's log-probabilities (``get_dist``), not read
+    from TorchRL's internals.
     The loss reads one agent's entries: see
     :class:`~torchrl_collab.modules.AgentView` and
     :class:`~torchrl_collab.objectives.SequentialHAPPOUpdate`, which builds
@@ -100,7 +106,10 @@ class HAPPOLoss(ClipPPOLoss):
         normalize_advantage (bool): standardise the reward (and cost)
             advantage over the valid entries of each call, before the factor
             weighting (HARL standardises over the whole batch: the same with
-            one minibatch). Defaults to ``True``.
+            one minibatch). Defaults to ``True``. Kept as
+            :attr:`standardize_advantage`; ClipPPOLoss's own
+            ``normalize_advantage`` stays ``False``, so the factor-weighted
+            advantage is not standardised a second time.
         lagrangian (bool): add the per-agent Lagrangian term. Defaults to ``False``.
         gamma (float): discount, used to convert the budget to per-step
             units. Defaults to ``0.99``.
@@ -162,6 +171,8 @@ class HAPPOLoss(ClipPPOLoss):
         tensor([0.0000, 0.2900])
     """
 
+    # Extending the parent's _AcceptedKeys is TorchRL's documented way to add keys to
+    # set_keys() / tensor_keys (see LossModule's docstring).
     @dataclass
     class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
         """ClipPPOLoss's keys plus the cost advantage and the correction factor.
@@ -211,11 +222,14 @@ class HAPPOLoss(ClipPPOLoss):
             clip_epsilon=clip_epsilon,
             entropy_coeff=entropy_coeff,
             critic_coeff=None,
-            normalize_advantage=normalize_advantage,
+            # forward() standardises before the factor weighting; ClipPPOLoss must not
+            # standardise M * A again
+            normalize_advantage=False,
             functional=functional,
             reduction=reduction,
             samples_mc_entropy=samples_mc_entropy,
         )
+        self.standardize_advantage = bool(normalize_advantage)
         self.lagrangian = lagrangian
         self.gamma = float(gamma)
         self.episode_length: float | None = None  # set with each budget
@@ -240,21 +254,27 @@ class HAPPOLoss(ClipPPOLoss):
         )
         if self.extra_costs:  # only then: single-constraint state dicts keep their keys
             self.register_buffer("extra_budgets", torch.zeros(len(self.extra_costs)))
-        self._last_log_weight = None
-        # ClipPPOLoss listed its in_keys before the Lagrangian options existed
-        self._set_in_keys()
+        self._custom_out_keys: list | None = None
 
     # -- keys -----------------------------------------------------------------
 
-    def _set_in_keys(self):
-        super()._set_in_keys()
+    @property
+    def in_keys(self):
+        """ClipPPOLoss's in_keys plus the advantage, the factor and each cost advantage.
+
+        Computed from :attr:`tensor_keys` on every access, so :meth:`set_keys` is reflected.
+        """
         keys = [self.tensor_keys.advantage, self.tensor_keys.factor]
         keys += [self._cost_advantage_key(name) for name in self.constraint_names]
-        self._in_keys = list(dict.fromkeys([*self._in_keys, *keys]))
+        return list(dict.fromkeys([*super().in_keys, *keys]))
+
+    @in_keys.setter
+    def in_keys(self, values):
+        ClipPPOLoss.in_keys.fset(self, values)
 
     @property
     def out_keys(self):
-        if self._out_keys is None:
+        if self._custom_out_keys is None:
             keys = [
                 "loss_objective",
                 "clip_fraction",
@@ -273,12 +293,12 @@ class HAPPOLoss(ClipPPOLoss):
                     constraint_key(k, name)
                     for k in ("lagrange_multiplier", "budget", "budget_per_step", "cost_surrogate")
                 ]
-            self._out_keys = keys
-        return self._out_keys
+            return keys
+        return self._custom_out_keys
 
     @out_keys.setter
     def out_keys(self, values):
-        self._out_keys = values
+        self._custom_out_keys = values
 
     # -- Lagrangian -----------------------------------------------------------
 
@@ -404,9 +424,22 @@ class HAPPOLoss(ClipPPOLoss):
 
     # -- forward --------------------------------------------------------------
 
+    def _mask_keys(self) -> tuple[NestedKey, ...]:
+        """The entries :attr:`loss_mask_key` names: ``"auto"`` is TorchRL's ``AUTO_LOSS_MASK_KEYS``.
+
+        The same rule ``ClipPPOLoss`` applies to its reductions, read from the
+        public ``loss_mask_key`` and ``AUTO_LOSS_MASK_KEYS``.
+        """
+        key = self.loss_mask_key
+        if key is None:
+            return ()
+        if isinstance(key, str) and key == "auto":
+            return tuple(AUTO_LOSS_MASK_KEYS)
+        return (key,)
+
     def _valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         mask = None
-        for key in self._loss_mask_keys():
+        for key in self._mask_keys():
             m = tensordict.get(key, None)
             if m is not None:
                 m = (
@@ -417,15 +450,24 @@ class HAPPOLoss(ClipPPOLoss):
                 mask = m if mask is None else mask & m
         return mask
 
-    def _maybe_normalize_advantage(self, advantage, tensordict, *, update_norm):
-        # forward() standardises before the factor weighting; the parent
-        # must not standardise M * A again.
-        return advantage
+    @torch.no_grad()
+    def ratio(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``pi_theta(a | o) / pi_old(a | o)`` per sample, ``[*B, 1]``, without gradient.
 
-    def _log_weight(self, tensordict, adv_shape):
-        out = super()._log_weight(tensordict, adv_shape)
-        self._last_log_weight = out[0].detach()
-        return out
+        ``pi_old`` is the log-probability at ``tensor_keys.sample_log_prob``; ``pi_theta``
+        the actor's (its parameters as the loss holds them) at ``tensor_keys.action``:
+        the ratio ClipPPOLoss clips, recomputed through the actor's public ``get_dist``.
+        """
+        params = (
+            self.actor_network_params.to_module(self.actor_network)
+            if self.functional
+            else contextlib.nullcontext()
+        )
+        with params:
+            dist = self.actor_network.get_dist(tensordict)
+        log_prob = dist.log_prob(tensordict.get(self.tensor_keys.action))
+        old_log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
+        return (log_prob - old_log_prob).unsqueeze(-1).exp()
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -438,7 +480,7 @@ class HAPPOLoss(ClipPPOLoss):
                 "(e.g. RewardCostGAE) and select this agent's entries."
             )
         mask = self._valid_mask(tensordict)
-        if self.normalize_advantage:
+        if self.standardize_advantage:
             advantage = masked_standardize(advantage, mask)
         raw_cost_advs = []
         if self.lagrangian:
@@ -453,7 +495,7 @@ class HAPPOLoss(ClipPPOLoss):
                 raw_cost_advs.append(raw_cost_adv)
                 cost_adv = (
                     masked_standardize(raw_cost_adv, mask)
-                    if self.normalize_advantage
+                    if self.standardize_advantage
                     else raw_cost_adv
                 )
                 advantage = advantage - lam * cost_adv
@@ -479,7 +521,7 @@ class HAPPOLoss(ClipPPOLoss):
             td_out.set("factor_min", fmin)
             td_out.set("factor_max", fmax)
             if self.lagrangian:
-                ratio = self._last_log_weight.exp()
+                ratio = self.ratio(tensordict)
                 budgets = self.budgets
                 per_step = episode_to_step_budget(budgets, self.gamma, self.episode_length)
                 for k, name in enumerate(self.constraint_names):
@@ -492,5 +534,4 @@ class HAPPOLoss(ClipPPOLoss):
                             ratio, factor, raw_cost_advs[k], expand_mask(mask, ratio)
                         ),
                     )
-        self._last_log_weight = None
         return td_out
