@@ -37,7 +37,8 @@ from torchrl_collab.allocation import FixedAllocator
 from torchrl_collab.envs import make_env
 from torchrl_collab.evaluation import evaluate
 from torchrl_collab.modules import make_agent_actors, make_critic
-from torchrl_collab.objectives import SequentialHAPPOUpdate, flatten_diagnostics
+from torchrl_collab.objectives import SequentialHAPPOUpdate
+from torchrl_collab.training import flatten_diagnostics
 
 # Short episodes in the smoke run, so that some end within its two batches.
 SMOKE = dict(total_frames=256, num_envs=8, rollout_steps=16, max_steps=12, eval_trials=2,

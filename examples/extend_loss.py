@@ -46,7 +46,8 @@ from torchrl_collab.allocation import EIAllocator, UniformAllocator
 from torchrl_collab.envs import make_env
 from torchrl_collab.evaluation import evaluate
 from torchrl_collab.modules import make_agent_actors, make_critic
-from torchrl_collab.objectives import SequentialHAPPOUpdate, flatten_diagnostics
+from torchrl_collab.objectives import SequentialHAPPOUpdate
+from torchrl_collab.training import flatten_diagnostics
 
 # The update reads constraint "spacing" at the paper's ("agents", "cost") + "_spacing".
 COST_KEY = ("agents", "cost_spacing")

@@ -52,7 +52,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_collab.allocation import UniformAllocator
 from torchrl_collab.modules import make_agent_actors, make_critic
-from torchrl_collab.objectives import SequentialHAPPOUpdate, flatten_diagnostics
+from torchrl_collab.objectives import SequentialHAPPOUpdate
+from torchrl_collab.training import flatten_diagnostics
 
 
 class CollisionPenaltyAsCost(Transform):

@@ -10,10 +10,10 @@ from torchrl_collab.objectives import (
     MAPPOUpdate,
     SequentialHAPPOUpdate,
     effective_horizon,
-    flatten_diagnostics,
     make_mappo_modules,
 )
 from torchrl_collab.objectives.synthetic import synthetic_team_batch
+from torchrl_collab.training import flatten_diagnostics
 
 torch.set_num_threads(1)
 

@@ -27,13 +27,11 @@ from torchrl_collab.objectives.lagrangian import (
 )
 from torchrl_collab.objectives.macpo import MACPOUpdate, conjugate_gradient, cpo_direction
 from torchrl_collab.objectives.mappo import MAPPOUpdate, make_mappo_modules
-from torchrl_collab.objectives.sequential import (
-    SequentialHAPPOUpdate,
-    SequentialUpdate,
-    flatten_diagnostics,
-)
+from torchrl_collab.objectives.sequential import BUDGET_HORIZONS, SequentialUpdate
+from torchrl_collab.objectives.sequential_happo import SequentialHAPPOUpdate
 
 __all__ = [
+    "BUDGET_HORIZONS",
     "COST_SURROGATE_TYPES",
     "HAPPOLoss",
     "LagrangeMultiplier",
@@ -51,6 +49,5 @@ __all__ = [
     "cpo_direction",
     "effective_horizon",
     "episode_to_step_budget",
-    "flatten_diagnostics",
     "make_mappo_modules",
 ]

@@ -13,6 +13,7 @@ from torchrl.objectives import ValueEstimators
 from torchrl.objectives.multiagent import MAPPOLoss
 
 from torchrl_collab.modules import _unbatched, make_critic, make_shared_actor
+from torchrl_collab.objectives._optim import guarded_step, mean_diagnostics
 from torchrl_collab.objectives._utils import check_int, check_positive, check_unit_interval
 from torchrl_collab.objectives.critic import minibatch_indices
 
@@ -179,27 +180,14 @@ class MAPPOUpdate(nn.Module):
             ):
                 out = self.loss(data if idx is None else data[idx])
                 total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
-                if not bool(torch.isfinite(total)):
+                grad_norm = guarded_step(self.optimizer, params, total, self.max_grad_norm)
+                if grad_norm is None:
                     skipped += 1
                     continue
-                self.optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(
-                    params, self.max_grad_norm if self.max_grad_norm else float("inf")
-                )
-                if not bool(torch.isfinite(grad_norm)):
-                    skipped += 1
-                    self.optimizer.zero_grad(set_to_none=True)
-                    continue
-                self.optimizer.step()
                 out = out.detach()
-                out.set("grad_norm", grad_norm.detach())
+                out.set("grad_norm", grad_norm)
                 stats.append(out)
-        mean = (
-            {k: torch.stack([s.get(k) for s in stats]).float().mean() for k in stats[0].keys()}
-            if stats
-            else {}
-        )
+        mean = mean_diagnostics(stats) if stats else {}
         agent_keys = [
             "loss_objective",
             "loss_entropy",

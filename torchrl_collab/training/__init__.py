@@ -8,6 +8,7 @@ from torchrl_collab.training.builders import (
     build_policy_and_update,
 )
 from torchrl_collab.training.config import METHODS, TrainConfig, build_parser, parse_config
+from torchrl_collab.training.diagnostics import flatten_diagnostics
 from torchrl_collab.training.trainer import CHECKPOINT, Trainer, TrainingDiverged, train_method
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "build_env",
     "build_parser",
     "build_policy_and_update",
+    "flatten_diagnostics",
     "parse_config",
     "train_method",
 ]

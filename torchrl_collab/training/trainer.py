@@ -35,8 +35,8 @@ from torchrl.collectors import Collector
 
 from torchrl_collab.allocation import BudgetAllocator
 from torchrl_collab.evaluation import EvaluationResult, evaluate
-from torchrl_collab.objectives import flatten_diagnostics
 from torchrl_collab.training.config import TrainConfig
+from torchrl_collab.training.diagnostics import flatten_diagnostics
 
 CHECKPOINT = "checkpoint.pt"
 
