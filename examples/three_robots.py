@@ -27,9 +27,14 @@ import argparse
 
 import torch
 
-from torchrl_collab.allocation import EIAllocator
 from torchrl_collab.envs import TeamSpec, make_env
-from torchrl_collab.training import TrainConfig, Trainer, build_policy_and_update, parse_config
+from torchrl_collab.training import (
+    TrainConfig,
+    Trainer,
+    build_allocator,
+    build_policy_and_update,
+    parse_config,
+)
 
 DEFAULTS = dict(total_frames=4_000_000, run_dir="runs/three_robots")
 # Four tiny iterations with 12-step episodes: enough observations for the GP to be used.
@@ -55,9 +60,7 @@ def main(argv=None):
                    num_threads=config.num_threads or None,
                    **({"max_steps": SMOKE_MAX_STEPS} if options.smoke else {}))
     policy, update = build_policy_and_update(config, env)  # 3 actors, 3 multipliers
-    allocator = EIAllocator(3, window=config.allocator_window, min_share=config.min_share,
-                            acquisition=config.acquisition, reward_weight=config.reward_weight,
-                            cost_weight=config.cost_weight, seed=config.seed)
+    allocator = build_allocator(config, n_agents=3)  # EIAllocator over the 3-simplex
     trainer = Trainer(config, env, policy, update, allocator=allocator)
     result = trainer.train()
 

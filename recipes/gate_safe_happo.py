@@ -22,10 +22,10 @@ Safe Reinforcement Learning". Each iteration (see ``Trainer.iteration``):
     python recipes/gate_safe_happo.py --resume runs/safe_happo_gate_s0
 """
 
-from torchrl_collab.allocation import EIAllocator
 from torchrl_collab.training import (
     TrainConfig,
     Trainer,
+    build_allocator,
     build_env,
     build_policy_and_update,
     parse_config,
@@ -36,10 +36,8 @@ def main(argv=None):
     config = parse_config(argv, description=__doc__, defaults=TrainConfig(method="safe_happo"))
     env = build_env(config)  # TransportEnv + r_f, r_d, c_m, c_c + episode metrics
     policy, update = build_policy_and_update(config, env)  # SequentialHAPPOUpdate(lagrangian)
-    allocator = EIAllocator(
-        env.base_env.n_agents, window=config.allocator_window, min_share=config.min_share,
-        acquisition=config.acquisition, reward_weight=config.reward_weight,
-        cost_weight=config.cost_weight, seed=config.seed)
+    # EIAllocator(window, min_share, acquisition, reward_weight, cost_weight, seed) from config
+    allocator = build_allocator(config, env.base_env.n_agents)
     result = Trainer(config, env, policy, update, allocator=allocator).train()
     print(result.markdown("safe HAPPO + EI allocation (ours)"))
 

@@ -71,7 +71,13 @@ def build_policy_and_update(config: TrainConfig, env):
 
 
 def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | None:
-    """The budget allocator of the method (``None`` for the reward-only baselines)."""
+    """The budget allocator of the method (``None`` for the reward-only baselines).
+
+    The one place an allocator is built from a config: an :class:`EIAllocator`
+    (``allocator_window``, ``min_share``, ``acquisition``, ``reward_weight``,
+    ``cost_weight``, ``seed``) for ``safe_happo`` and ``macpo``, a
+    :class:`UniformAllocator` for ``uca``.
+    """
     kind = ALLOCATORS.get(config.method)
     if kind is None:
         return None
