@@ -15,10 +15,13 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from torchrl_collab.allocation.acquisition import ACQUISITIONS
+from torchrl_collab.envs.scenes import SCENES
+from torchrl_collab.objectives.sequential import BUDGET_HORIZONS
+
 METHODS = ("safe_happo", "uca", "happo", "mappo", "macpo")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
-SCENE_NAMES = ("gate", "gate_narrow", "corridor", "forest")
-ACQUISITIONS = ("ei", "log_ei", "log_nei")
+SCENE_NAMES = tuple(SCENES)
 
 
 @dataclass
@@ -68,8 +71,9 @@ class TrainConfig:
     lagrangian_max_step: float = field(default=0.05, metadata={
         "help": "bound on each lambda step (0: unbounded, the paper's update)"})
     budget_horizon: str = field(default="episode", metadata={
-        "help": "per-step conversion of budgets: 'episode' (mean episode length) or "
-                "'discounted' (1/(1-gamma))"})
+        "help": f"one of {BUDGET_HORIZONS}: the per-step budget is c_i / H with "
+                "H = (1-gamma^L)/(1-gamma) at the mean episode length L ('episode') or "
+                "H = 1/(1-gamma) ('discounted')"})
     cost_penalty: float = field(default=1.0, metadata={
         "help": "coefficient of the cost folded into the reward (happo, mappo)"})
 
@@ -94,7 +98,7 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field and its allowed values."""
         choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS,
-                   "budget_horizon": ("episode", "discounted")}
+                   "budget_horizon": BUDGET_HORIZONS, "scene": SCENE_NAMES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{_flag(name)} must be one of {list(allowed)}, "
