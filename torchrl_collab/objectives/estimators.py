@@ -113,6 +113,13 @@ class RewardCostGAE(TensorDictModuleBase):
         (torch.Size([4, 6, 2, 1]), torch.Size([4, 6, 2, 1]))
     """
 
+    # Why not a subclass of TorchRL's ValueEstimatorBase, for its set_keys / tensor_keys:
+    # that base is one estimator over one value_network, and its constructor brings
+    # options (shifted, differentiable, skip_existing, value chunking, vmap) and a
+    # forward(params=, target_params=) contract that this two-critic estimator does not
+    # honour, so a loss or a user would take it for something it is not; its set_keys also
+    # refuses None (ours restores the default). The GAE recursion itself is TorchRL's
+    # (self._gae); these few lines only name the keys.
     @dataclass
     class _AcceptedKeys:
         """Keys read and written; change them with :meth:`RewardCostGAE.set_keys`.
