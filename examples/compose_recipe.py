@@ -16,6 +16,11 @@ Here it is written out, so you can see what each object does and swap any of the
 Each iteration: collect -> J_R, J_C from the episodes that ended -> d = u - J_C ->
 budgets c_i = share_i * d -> update(batch, budgets) -> log.
 
+The loop is written out once here on purpose. The same objects run under the library's
+``Trainer`` (logging, atomic checkpoints, ``--resume``, rollback on divergence, evaluation,
+figures) with ``Trainer(config, env, policy, update, allocator=allocator).train()``; for an
+env other than the transport env, give it an ``EnvAdapter`` (``examples/other_env.py``).
+
     python examples/compose_recipe.py                      # 3M frames, 300 envs: ~10 min*
     python examples/compose_recipe.py --total-frames 600000 --num-envs 100
     python examples/compose_recipe.py --smoke              # seconds: checks that it runs

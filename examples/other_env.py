@@ -16,15 +16,18 @@ make it a constrained task for ``SequentialHAPPOUpdate``:
     RewardSum                 the episode reward, for J_R
     FlattenObservation        ``"state"``: every agent's observation, for the critics
 
-The actors, critics, GAE, HAPPO losses, multipliers and the allocator are exactly the
-ones the transport recipes use; only the group name and keys are read from the env.
+The actors, critics, GAE, HAPPO losses, multipliers, the allocator and the ``Trainer``
+(logging, checkpoints, rollback, evaluation, figures) are exactly the ones the transport
+recipes use; only the group name and keys are read from the env, and an
+``EpisodeSumsAdapter`` tells the Trainer where the episode sums are and how to evaluate.
 
     pip install vmas                                   # (the ``vmas`` extra)
     python examples/other_env.py                       # 1M frames, 300 envs: ~11 min*
     python examples/other_env.py --smoke
 
 Outputs in ``--run-dir``: ``history.json`` and ``eval.json`` (deterministic policy:
-``passed_rate``, ``collision_rate``, ``episode_reward``, ``episode_cost``).
+``passed_rate``, ``collision_rate``, ``episode_reward``, ``episode_cost``), and the
+Trainer's ``config.json``, ``checkpoint.pt``, ``summary.json``, ``logs/`` and figures.
 (*) wall-clock time measured on 2 CPU cores (VMAS steps 300 envs at ~3.4k env-steps/s there).
 """
 
@@ -32,11 +35,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
 from torchrl.data import Unbounded
 from torchrl.envs import (
     ClipTransform,
@@ -50,10 +53,9 @@ from torchrl.envs import (
 from torchrl.envs.libs.vmas import VmasEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_collab.allocation import UniformAllocator
 from torchrl_collab.modules import make_agent_actors, make_critic
 from torchrl_collab.objectives import SequentialHAPPOUpdate
-from torchrl_collab.training import flatten_diagnostics
+from torchrl_collab.training import EpisodeSumsAdapter, TrainConfig, Trainer, build_allocator
 
 
 class CollisionPenaltyAsCost(Transform):
@@ -160,50 +162,54 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     if args.smoke:
         torch.set_num_threads(1)
-    run_dir = Path(args.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    # The run's budget and the update's hyperparameters; TrainConfig's transport-only
+    # fields (scene, num_threads, cost_penalty) do not apply to VMAS and stay unused.
+    config = TrainConfig(
+        method="uca", total_frames=args.total_frames, num_envs=args.num_envs,
+        rollout_steps=args.rollout_steps, seed=args.seed, run_dir=args.run_dir,
+        eval_trials=args.eval_envs, progress=not args.smoke, cost_limit=args.cost_limit,
+        epochs=args.epochs, minibatches=2, hidden=tuple(args.hidden), lagrangian_lr=0.05,
+        lagrangian_max=100.0, lagrangian_max_step=0.0)
 
-    env = make_vmas_env(num_envs=args.num_envs, max_steps=args.max_steps, seed=args.seed)
+    env = make_vmas_env(num_envs=config.num_envs, max_steps=args.max_steps, seed=config.seed)
     group = next(iter(env.base_env.group_map))
     # The library's modules, on VMAS's group: one actor per agent, critics on "state".
-    policy = make_agent_actors(env, group=group, num_cells=args.hidden)
+    policy = make_agent_actors(env, group=group, num_cells=config.hidden,
+                               init_scale=math.exp(config.init_log_std))
     update = SequentialHAPPOUpdate(
-        policy, make_critic(env, num_cells=args.hidden),
-        make_critic(env, value_key="cost_value", num_cells=args.hidden),
-        lagrangian=True, num_epochs=args.epochs, num_minibatches=2, multiplier_lr=0.05,
-        multiplier_max=100.0, seed=args.seed)
+        policy, make_critic(env, num_cells=config.hidden),
+        make_critic(env, value_key="cost_value", num_cells=config.hidden), lagrangian=True,
+        lr=config.actor_lr, critic_lr=config.critic_lr, num_epochs=config.epochs,
+        num_minibatches=config.minibatches, clip_epsilon=config.clip_epsilon,
+        entropy_coeff=config.entropy_coeff, gamma=config.gamma, lmbda=config.gae_lambda,
+        max_grad_norm=config.max_grad_norm, multiplier_init=config.lagrangian_init,
+        multiplier_lr=config.lagrangian_lr, multiplier_max=config.lagrangian_max,
+        multiplier_max_step=config.lagrangian_max_step or None,
+        budget_horizon=config.budget_horizon, seed=config.seed)
     # The estimator reads the env's keys; with another group name only these change.
     update.estimator.set_keys(
         reward=(group, "reward"), cost=(group, "cost"), advantage=(group, "advantage"),
         value_target=(group, "value_target"), cost_advantage=(group, "cost_advantage"),
         cost_value_target=(group, "cost_value_target"))
-    allocator = UniformAllocator(policy.n_agents)
+    allocator = build_allocator(config, policy.n_agents)  # "uca": UniformAllocator
 
-    collector = Collector(env, policy, frames_per_batch=args.num_envs * args.rollout_steps,
-                          total_frames=args.total_frames, auto_register_policy_transforms=False)
-    J_R = J_C = None
-    history, frames = [], 0
-    for batch in collector:
-        frames += batch.numel()
-        done = batch["next", "done"].squeeze(-1)
-        if done.any():  # team values are broadcast per agent: read agent 0
-            J_R = batch["next", group, "episode_reward"][done][:, 0].mean().item()
-            J_C = batch["next", group, "episode_cost"][done][:, 0].mean().item()
-        allocator.propose()
-        d = args.cost_limit - (J_C if J_C is not None else 0.0)
-        diagnostics = update(batch, allocator.budgets(d))
-        row = {"frames": frames, "d": d, "J_R": J_R, "J_C": J_C,
-               **flatten_diagnostics(diagnostics)}
-        history.append(row)
-        print(f"frames {frames:>8}  J_R {J_R if J_R is not None else float('nan'):7.2f}  "
-              f"J_C {J_C if J_C is not None else float('nan'):6.2f}  lambda "
-              f"{[round(v, 3) for v in diagnostics['agents', 'lagrange_multiplier'].tolist()]}")
-    collector.shutdown()
-    (run_dir / "history.json").write_text(json.dumps(history, indent=1) + "\n")
-
-    result = evaluate_vmas(policy, group=group, episodes=args.eval_envs,
-                           max_steps=args.max_steps, seed=10_000 + args.seed)
-    (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
+    # The library's Trainer runs the loop (as for the transport recipes); the adapter tells
+    # it where VMAS keeps the episode sums (team values broadcast per agent) and how to
+    # evaluate.
+    adapter = EpisodeSumsAdapter(
+        (group, "episode_reward"), (group, "episode_cost"),
+        evaluate=lambda policy, config: evaluate_vmas(
+            policy, group=group, episodes=config.eval_trials, max_steps=args.max_steps,
+            seed=config.evaluation_seed))
+    trainer = Trainer(config, env, policy, update, allocator=allocator, env_adapter=adapter)
+    result = trainer.train()
+    history = trainer.history
+    for row in history:
+        lambdas = [round(row[f"agents/lagrange_multiplier/{i}"], 3)
+                   for i in range(policy.n_agents)]
+        print(f"frames {row['frames']:>8}  J_R {row['J_R']:7.2f}  J_C {row['J_C']:6.2f}  "
+              f"lambda {lambdas}")
+    (Path(config.run_dir) / "history.json").write_text(json.dumps(history, indent=1) + "\n")
     print(result)
     return result, history
 

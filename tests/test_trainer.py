@@ -77,3 +77,23 @@ def test_estimates_come_from_finished_episodes(tmp_path):
     expected = td["next", "episode", "cost"][done].mean().item()
     assert stats["episodes"] == done.sum().item()
     assert math.isclose(trainer.estimates["J_C"], expected, rel_tol=1e-6)
+
+
+def test_an_env_other_than_the_transport_env_needs_an_adapter(tmp_path):
+    from torchrl_collab.training import EnvAdapter, TransportEnvAdapter
+
+    trainer, env = _trainer(tmp_path)
+    assert isinstance(trainer.env_adapter, TransportEnvAdapter)  # the default
+    config = trainer.config
+    with pytest.raises(TypeError, match="EnvAdapter"):
+        Trainer(config, env.base_env.scene, trainer.policy, trainer.update)
+
+    class Counting(EnvAdapter):  # the smallest adapter: episode metrics only
+        def episode_statistics(self, batch):
+            return {"episodes": 1.0, "episode/reward": 2.0, "episode/cost": 3.0}
+
+    other = Trainer(config, env, trainer.policy, trainer.update, env_adapter=Counting())
+    td = env.rollout(3, break_when_any_done=False)
+    assert other.episode_statistics(td)["episode/reward"] == 2.0
+    assert other.estimates == {"J_R": 2.0, "J_C": 3.0}
+    assert other._state()["env_generator"] is None and other.env_adapter.evaluate(None, config) is None

@@ -1,5 +1,6 @@
 """Training plumbing shared by the recipes: config and flags, builders, the Trainer."""
 
+from torchrl_collab.training.adapters import EnvAdapter, EpisodeSumsAdapter, TransportEnvAdapter
 from torchrl_collab.training.builders import (
     ALLOCATORS,
     PENALTY_METHODS,
@@ -14,11 +15,14 @@ from torchrl_collab.training.trainer import CHECKPOINT, Trainer, TrainingDiverge
 __all__ = [
     "ALLOCATORS",
     "CHECKPOINT",
+    "EnvAdapter",
+    "EpisodeSumsAdapter",
     "METHODS",
     "PENALTY_METHODS",
     "TrainConfig",
     "Trainer",
     "TrainingDiverged",
+    "TransportEnvAdapter",
     "build_allocator",
     "build_env",
     "build_parser",

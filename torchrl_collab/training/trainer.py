@@ -34,7 +34,12 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 
 from torchrl_collab.allocation import BudgetAllocator
-from torchrl_collab.evaluation import EvaluationResult, evaluate
+from torchrl_collab.training.adapters import (
+    EPISODE_COST,
+    EPISODE_REWARD,
+    EnvAdapter,
+    default_adapter,
+)
 from torchrl_collab.training.config import TrainConfig
 from torchrl_collab.training.diagnostics import flatten_diagnostics
 
@@ -50,14 +55,19 @@ class Trainer:
 
     Args:
         config: the run's :class:`TrainConfig`.
-        env: the training env (a :func:`~torchrl_collab.envs.make_env` env).
-        policy: the module that acts (reads the env's tensordict, writes
-            ``("agents", "action")`` and its log-probability).
+        env: the training env: a :func:`~torchrl_collab.envs.make_env` env, or any
+            TorchRL env with an ``env_adapter``.
+        policy: the module that acts (reads the env's tensordict, writes the
+            actions and their log-probability).
         update: called as ``update(batch, budgets)``; returns diagnostics.
 
     Keyword Args:
         allocator: the budget allocator, or ``None`` for methods without budgets.
         max_rollbacks: consecutive divergent iterations tolerated before stopping.
+        env_adapter: what the Trainer reads from the env (episode metrics, RNG state,
+            evaluation, its figure), see :mod:`torchrl_collab.training.adapters`.
+            Defaults to :class:`~torchrl_collab.training.TransportEnvAdapter` for a
+            transport env; required for any other env.
 
     Examples:
         >>> import tempfile
@@ -76,10 +86,12 @@ class Trainer:
     """
 
     def __init__(self, config: TrainConfig, env, policy, update, *,
-                 allocator: BudgetAllocator | None = None, max_rollbacks: int = 3):
+                 allocator: BudgetAllocator | None = None, max_rollbacks: int = 3,
+                 env_adapter: EnvAdapter | None = None):
         self.config = config
         self.env, self.policy, self.update, self.allocator = env, policy, update, allocator
         self.max_rollbacks = max_rollbacks
+        self.env_adapter = env_adapter if env_adapter is not None else default_adapter(env)
         self.run_dir = Path(config.run_dir or f"runs/{config.method}_{config.scene}_s{config.seed}")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.iteration_count = 0
@@ -99,7 +111,7 @@ class Trainer:
         self.logger = self._make_logger()
 
     # --------------------------------------------------------------- the loop
-    def train(self) -> EvaluationResult | None:
+    def train(self):
         """Train until ``total_frames``, then evaluate and draw the figures."""
         cfg = self.config
         remaining = cfg.total_frames - self.frames
@@ -172,25 +184,15 @@ class Trainer:
     def episode_statistics(self, batch: TensorDictBase) -> dict:
         """Means over the episodes that ended in ``batch``; updates the ``J_R``/``J_C`` estimates.
 
-        ``J_R`` and ``J_C`` are the mean undiscounted episode reward and cost
-        (the estimate SafePO uses); when no episode ended in the batch the
-        previous estimates are kept.
+        The metrics are the env adapter's
+        (:meth:`~torchrl_collab.training.EnvAdapter.episode_statistics`); ``J_R``
+        and ``J_C`` are its ``"episode/reward"`` and ``"episode/cost"``, the mean
+        undiscounted episode reward and cost (the estimate SafePO uses). When no
+        episode ended in the batch the previous estimates are kept.
         """
-        done = batch.get(("next", "done")).squeeze(-1)
-        count = int(done.sum())
-        out = {"episodes": float(count)}
-        for group in ("reward_terms", "cost_terms"):  # per-step means of each term
-            terms = batch.get(("next", group), None)
-            if terms is not None:
-                out.update({f"{group}/{k}": v.float().mean().item() for k, v in terms.items()})
-        if count == 0:
-            return out
-        episode = batch.get(("next", "episode"))[done]
-        for key in ("reward", "cost", "duration_s", "straightness"):
-            out[f"episode/{key}"] = episode.get(key).float().mean().item()
-        for key in ("arrived", "collided", "physics_failure"):
-            out[f"episode/{key}"] = episode.get(key).float().mean().item()
-        self.estimates = {"J_R": out["episode/reward"], "J_C": out["episode/cost"]}
+        out = self.env_adapter.episode_statistics(batch)
+        if EPISODE_REWARD in out:
+            self.estimates = {"J_R": out[EPISODE_REWARD], "J_C": out[EPISODE_COST]}
         return out
 
     # ----------------------------------------------------------- reliability
@@ -243,7 +245,6 @@ class Trainer:
     def _state(self) -> dict:
         """Everything needed to continue the run exactly (deep copies)."""
         gen = getattr(self.update, "generator", None)
-        base = self.env.base_env if hasattr(self.env, "base_env") else self.env
         return copy.deepcopy({
             "update": self.update.state_dict(),
             "optimizers": {k: [o.state_dict() for o in v] for k, v in self._optimizers().items()},
@@ -251,7 +252,7 @@ class Trainer:
             "allocator": None if self.allocator is None else self.allocator.state_dict(),
             "last_shares": self.last_shares,
             "estimates": dict(self.estimates),
-            "env_generator": base._generator.get_state(),
+            "env_generator": self.env_adapter.rng_state(),
             "torch_rng": torch.get_rng_state(),
             "counters": {"iteration": self.iteration_count, "frames": self.frames,
                          "elapsed": self.elapsed, "rollbacks": self.rollbacks},
@@ -289,8 +290,7 @@ class Trainer:
         self.iteration_count, self.frames = counters["iteration"], counters["frames"]
         self.elapsed, self.rollbacks = counters["elapsed"], counters["rollbacks"]
         self.history = list(saved["history"])
-        base = self.env.base_env if hasattr(self.env, "base_env") else self.env
-        base._generator.set_state(state["env_generator"])
+        self.env_adapter.set_rng_state(state["env_generator"])
         torch.set_rng_state(state["torch_rng"])
 
     # ---------------------------------------------------------------- logging
@@ -321,21 +321,22 @@ class Trainer:
         self.save_checkpoint()
 
     # ------------------------------------------------------------------- end
-    def finish(self) -> EvaluationResult | None:
-        """Evaluate the policy (Table II row) and draw the run's figures."""
+    def finish(self):
+        """Evaluate the policy (the env adapter's evaluation: for a transport env the Table II
+        row) and draw the run's figures; returns the evaluation result."""
         cfg = self.config
-        base = self.env.base_env if hasattr(self.env, "base_env") else self.env
-        # the team the policy was trained with (e.g. three robots), on unseen seeds
-        result = evaluate(self.policy, scene=cfg.scene, trials=cfg.eval_trials,
-                          seed=cfg.evaluation_seed, env_kwargs={"team": base.team})
-        result.save(self.run_dir / "eval.json")
-        summary = {**result.row(), "method": cfg.method, "frames": self.frames,
+        result = self.env_adapter.evaluate(self.policy, cfg)
+        row = {}
+        if result is not None:
+            row = result.row() if hasattr(result, "row") else dict(result)
+            (self.run_dir / "eval.json").write_text(json.dumps(row, indent=2) + "\n")
+        summary = {**row, "method": cfg.method, "frames": self.frames,
                    "train_time_s": round(self.elapsed, 1), "rollbacks": self.rollbacks}
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         self.plot(result)
         return result
 
-    def plot(self, result: EvaluationResult | None = None) -> None:
+    def plot(self, result=None) -> None:
         try:
             from torchrl_collab import plotting
         except ImportError:  # pragma: no cover - matplotlib missing
@@ -361,10 +362,10 @@ class Trainer:
                                       for r in alloc]
             plotting.plot_allocation(history, self.run_dir / "allocation.png")
         if result is not None:
-            plotting.plot_trajectories(result, self.run_dir / "trajectories.png")
+            self.env_adapter.plot_evaluation(result, self.run_dir / "trajectories.png")
 
 
-def train_method(config: TrainConfig) -> EvaluationResult | None:
+def train_method(config: TrainConfig):
     """Build the env, policy, update and allocator of ``config.method`` and train them."""
     from torchrl_collab.training.builders import (
         build_allocator,
@@ -390,8 +391,9 @@ def _progress(config: TrainConfig, initial: int):
 def _postfix(row: dict) -> str:
     parts = [f"fps {row.get('fps', 0):.0f}"]
     if "episode/reward" in row:
-        parts += [f"R {row['episode/reward']:.1f}", f"C {row['episode/cost']:.2f}",
-                  f"arrive {row['episode/arrived']:.2f}"]
+        parts += [f"R {row['episode/reward']:.1f}", f"C {row['episode/cost']:.2f}"]
+    if "episode/arrived" in row:
+        parts.append(f"arrive {row['episode/arrived']:.2f}")
     lambdas = sorted(k for k in row if k.startswith("agents/lagrange_multiplier/"))
     if lambdas:
         parts.append("lambda " + "/".join(f"{row[k]:.2f}" for k in lambdas))
