@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_collab.envs import make_env
 from torchrl_collab.modules import make_agent_actors
@@ -60,3 +61,240 @@ def test_device_other_than_cpu_is_a_clear_error(capsys):
     assert "--device must be 'cpu'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--init-log-std must be a finite number"):
         TrainConfig(init_log_std=float("nan"))
+
+
+# -- every TrainConfig field reaches the object it configures ----------------------------
+
+#: A valid value other than the default for every field (method, run_dir, resume and device
+#: are checked on their own below).
+NON_DEFAULT = dict(
+    scene="corridor", total_frames=12, num_envs=3, rollout_steps=2, seed=7, num_threads=1,
+    logger="none", eval_trials=3, eval_seed=123, progress=False, cost_limit=2.5,
+    allocator_window=4, acquisition="ei", min_share=0.2, reward_weight=0.7, cost_weight=1.3,
+    lagrangian_lr=0.4, lagrangian_init=0.3, lagrangian_max=7.0, lagrangian_max_step=0.02,
+    budget_horizon="discounted", cost_penalty=2.0, actor_lr=1e-3, critic_lr=2e-3, epochs=2,
+    minibatches=1, clip_epsilon=0.3, entropy_coeff=0.02, gamma=0.95, gae_lambda=0.9,
+    max_grad_norm=5.0, hidden=(16, 8), init_log_std=-1.0, target_kl=0.02,
+)
+
+
+class Built:
+    """The objects a recipe builds from one config, and what its run handed on."""
+
+    def __init__(self, method, run_dir):
+        from torchrl_collab.training import Trainer, build_allocator, build_env
+
+        self.config = TrainConfig(method=method, run_dir=str(run_dir), **NON_DEFAULT)
+        self.env = build_env(self.config)
+        self.policy, self.update = build_policy_and_update(self.config, self.env)
+        self.allocator = build_allocator(self.config, self.env.base_env.n_agents)
+        self.trainer = Trainer(self.config, self.env, self.policy, self.update,
+                               allocator=self.allocator)
+
+    def run(self):
+        """train() with the collector and the evaluation recorded instead of run."""
+        from torchrl_collab import evaluation
+        from torchrl_collab.training import trainer as trainer_module
+
+        recorded = {}
+
+        class RecordingCollector:
+            def __init__(self, env, policy, **kwargs):
+                recorded["collector"] = kwargs
+
+            def __iter__(self):
+                return iter(())
+
+            def shutdown(self):
+                pass
+
+        def recording_evaluate(policy, **kwargs):
+            recorded["evaluate"] = kwargs
+
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(trainer_module, "Collector", RecordingCollector)
+            mp.setattr(evaluation, "evaluate", recording_evaluate)
+            self.trainer.train()
+        self.recorded = recorded
+        return self
+
+    def budgets_of_one_iteration(self):
+        """The budgets and logged row of one Trainer.iteration, the update only recorded."""
+        seen = {}
+        update = self.trainer.update
+
+        class RecordingUpdate:
+            def __call__(self, batch, budgets):
+                seen["budgets"] = budgets
+                return TensorDict({}, [])
+
+            def __getattr__(self, name):
+                return getattr(update, name)
+
+        batch = self.env.rollout(2, self.policy, break_when_any_done=False)
+        self.trainer.update = RecordingUpdate()
+        try:
+            row = self.trainer.iteration(batch)
+        finally:
+            self.trainer.update = update
+        return row, seen["budgets"]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    cache = {}
+
+    def get(method):
+        if method not in cache:
+            cache[method] = Built(method, tmp_path_factory.mktemp(method)).run()
+        return cache[method]
+
+    return get
+
+
+def _lr(optimizer):
+    return optimizer.param_groups[0]["lr"]
+
+
+def _sizes(module):
+    return [m.out_features for m in module.modules() if isinstance(m, torch.nn.Linear)]
+
+
+def _check_resume(b, _):
+    from torchrl_collab.training import Trainer
+
+    trainer = b.trainer
+    trainer.frames = 42
+    trainer._last_good = trainer._state()
+    trainer.save_checkpoint()
+    config = parse_config(["--resume", str(trainer.run_dir)], description="",
+                          defaults=TrainConfig())
+    resumed = Trainer(config, b.env, b.policy, b.update, allocator=b.allocator)
+    assert config.resume == str(trainer.run_dir) and resumed.frames == 42
+
+
+def _check_device(b, _):  # only "cpu" acts; anything else is refused, not ignored
+    assert TrainConfig().device == "cpu"
+    with pytest.raises(ValueError, match="--device"):
+        TrainConfig(device="cuda")
+
+
+def _check_method(b, _):
+    from torchrl_collab.allocation import EIAllocator, UniformAllocator
+    from torchrl_collab.objectives import MACPOUpdate, MAPPOUpdate, SequentialHAPPOUpdate
+
+    kinds = {m: (type(b(m).update), type(b(m).allocator)) for m in
+             ("safe_happo", "uca", "happo", "mappo", "macpo")}
+    assert kinds == {"safe_happo": (SequentialHAPPOUpdate, EIAllocator),
+                     "uca": (SequentialHAPPOUpdate, UniformAllocator),
+                     "happo": (SequentialHAPPOUpdate, type(None)),
+                     "mappo": (MAPPOUpdate, type(None)),
+                     "macpo": (MACPOUpdate, EIAllocator)}
+    assert b("safe_happo").update.lagrangian and not b("happo").update.lagrangian
+
+
+def _penalty(env):
+    from torchrl_collab.envs import CostPenalty
+
+    return [t.coeff for t in env.transform if isinstance(t, CostPenalty)]
+
+
+#: field -> check(get, value): ``get(method)`` is the Built of that method.
+CHECKS = {
+    "method": _check_method,
+    "scene": lambda b, v: b("safe_happo").env.base_env.scene.name == v,
+    "total_frames": lambda b, v: b("safe_happo").recorded["collector"]["total_frames"] == v,
+    "num_envs": lambda b, v: b("safe_happo").env.batch_size == (v,),
+    "rollout_steps": lambda b, v: (
+        b("safe_happo").recorded["collector"]["frames_per_batch"] == NON_DEFAULT["num_envs"] * v),
+    "seed": lambda b, v: (
+        b("safe_happo").env.base_env._generator.initial_seed() == v
+        and b("safe_happo").update.generator.initial_seed() == v
+        and b("mappo").update.generator.initial_seed() == v
+        and b("safe_happo").allocator._generator.initial_seed() == v),
+    "run_dir": lambda b, v: (str(b("safe_happo").trainer.run_dir) == b("safe_happo").config.run_dir
+                             and (b("safe_happo").trainer.run_dir / "summary.json").is_file()),
+    "resume": lambda b, v: _check_resume(b("safe_happo"), v),
+    "device": lambda b, v: _check_device(b, v),
+    "num_threads": lambda b, v: b("safe_happo").env.base_env.batch.nthread == v,
+    "logger": lambda b, v: b("safe_happo").trainer.logger is None,
+    "eval_trials": lambda b, v: b("safe_happo").recorded["evaluate"]["trials"] == v,
+    "eval_seed": lambda b, v: b("safe_happo").recorded["evaluate"]["seed"] == v,
+    "progress": lambda b, v: __import__(
+        "torchrl_collab.training.trainer", fromlist=["_"])._progress(b("safe_happo").config,
+                                                                     0) is None,
+    "cost_limit": lambda b, v: (
+        lambda row, budgets: row["d"] == v and float(budgets.sum()) == pytest.approx(v)
+    )(*b("uca").budgets_of_one_iteration()),
+    "allocator_window": lambda b, v: b("safe_happo").allocator.window == v,
+    "acquisition": lambda b, v: b("macpo").allocator.acquisition == v,
+    "min_share": lambda b, v: b("safe_happo").allocator.min_share == v,
+    "reward_weight": lambda b, v: (b("safe_happo").allocator.reward_weight == v
+                                   and b("uca").allocator.reward_weight == v),
+    "cost_weight": lambda b, v: (b("safe_happo").allocator.cost_weight == v
+                                 and b("uca").allocator.cost_weight == v),
+    "lagrangian_lr": lambda b, v: all(
+        loss.multiplier.lr == v for loss in b("safe_happo").update.losses),
+    "lagrangian_init": lambda b, v: all(
+        loss.multiplier.value.item() == pytest.approx(v) for loss in b("uca").update.losses),
+    "lagrangian_max": lambda b, v: all(
+        loss.multiplier.max_value == v for loss in b("safe_happo").update.losses),
+    "lagrangian_max_step": lambda b, v: all(
+        loss.multiplier.max_step == v for loss in b("safe_happo").update.losses),
+    "budget_horizon": lambda b, v: (b("safe_happo").update.budget_horizon == v
+                                    and b("macpo").update.budget_horizon == v),
+    "cost_penalty": lambda b, v: (_penalty(b("happo").env) == [v]
+                                  and _penalty(b("mappo").env) == [v]
+                                  and _penalty(b("safe_happo").env) == []),
+    "actor_lr": lambda b, v: (
+        all(_lr(o) == v for o in b("safe_happo").update.actor_optimizers)
+        and _lr(b("mappo").update.optimizer) == v),
+    "critic_lr": lambda b, v: all(
+        _lr(o) == v for m in ("safe_happo", "macpo") for o in b(m).update.critic_optimizers),
+    "epochs": lambda b, v: (b("safe_happo").update.num_epochs == v
+                            and b("safe_happo").update.critic_epochs == v
+                            and b("mappo").update.num_epochs == v
+                            and b("macpo").update.critic_epochs == v),
+    "minibatches": lambda b, v: (b("safe_happo").update.num_minibatches == v
+                                 and b("mappo").update.num_minibatches == v
+                                 and b("macpo").update.critic_minibatches == v),
+    "clip_epsilon": lambda b, v: (
+        b("safe_happo").update.losses[0].clip_epsilon.item() == pytest.approx(v)
+        and b("mappo").update.loss.clip_epsilon.item() == pytest.approx(v)),
+    "entropy_coeff": lambda b, v: (
+        b("safe_happo").update.losses[0].entropy_coeff.item() == pytest.approx(v)
+        and b("mappo").update.loss.entropy_coeff.item() == pytest.approx(v)),
+    "gamma": lambda b, v: (b("safe_happo").update.estimator.gamma == v
+                           and b("macpo").update.gamma == v
+                           and b("mappo").update.loss.value_estimator.gamma.item()
+                           == pytest.approx(v)),
+    "gae_lambda": lambda b, v: (b("safe_happo").update.estimator.lmbda == v
+                                and b("macpo").update.estimator.lmbda == v
+                                and b("mappo").update.loss.value_estimator.lmbda.item()
+                                == pytest.approx(v)),
+    "max_grad_norm": lambda b, v: all(
+        b(m).update.max_grad_norm == v for m in ("safe_happo", "mappo", "macpo")),
+    "hidden": lambda b, v: (_sizes(b("safe_happo").policy.actors[0])[:-1] == list(v)
+                            and _sizes(b("safe_happo").update.reward_critic)[:-1] == list(v)
+                            and _sizes(b("mappo").policy)[:-1] == list(v)),
+    "init_log_std": lambda b, v: all(
+        torch.equal(p, torch.full_like(p, v)) for m in ("safe_happo", "mappo")
+        for name, p in b(m).policy.named_parameters() if "state_independent_scale" in name),
+    "target_kl": lambda b, v: b("macpo").update.target_kl == v,
+}
+
+
+def test_every_field_has_a_check():
+    import dataclasses
+
+    assert set(CHECKS) == {f.name for f in dataclasses.fields(TrainConfig)}
+    assert set(NON_DEFAULT) == set(CHECKS) - {"method", "run_dir", "resume", "device"}
+
+
+@pytest.mark.parametrize("name", sorted(CHECKS))
+def test_field_reaches_what_it_configures(built, name):
+    value = NON_DEFAULT.get(name)
+    if name in NON_DEFAULT:
+        assert value != getattr(TrainConfig(), name), "the check must use a non-default value"
+    result = CHECKS[name](built, value)
+    assert result is None or result is True, f"{name}={value!r} did not reach its object"
