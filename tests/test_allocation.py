@@ -23,8 +23,6 @@ from torchrl_collab.allocation import (
 )
 from torchrl_collab.allocation.acquisition import ClosedFormExpectedImprovement
 
-torch.set_num_threads(1)
-
 OPT_1D = 0.3  # optimal share of agent 0 of the 2-agent objective
 OPT_3 = torch.tensor([0.5, 0.3, 0.2], dtype=torch.float64)
 

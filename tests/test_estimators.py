@@ -10,8 +10,6 @@ from torchrl.modules import PopArtValueNorm
 from torchrl_collab.objectives import RewardCostGAE
 from torchrl_collab.objectives.synthetic import synthetic_team_batch
 
-torch.set_num_threads(1)
-
 GAMMA, LMBDA = 0.9, 0.8
 
 

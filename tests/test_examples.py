@@ -1,9 +1,6 @@
 """Each example in examples/ runs in its smoke mode and does what its docstring says."""
 
-import importlib.util
-import json
 import math
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,26 +10,11 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_collab.envs import make_env
 from torchrl_collab.modules import make_agent_actors
 
-torch.set_num_threads(1)
-
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 TABLE_KEYS = {"scene", "trials", "collision_rate", "arrival_rate", "straightness", "time_s"}
 
 
-def load(name):
-    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def read_json(path):
-    assert path.is_file(), path
-    return json.loads(path.read_text())
-
-
-def test_compose_recipe(tmp_path):
-    result, history = load("compose_recipe").main(["--smoke", "--run-dir", str(tmp_path)])
+def test_compose_recipe(tmp_path, load_example, read_json):
+    result, history = load_example("compose_recipe").main(["--smoke", "--run-dir", str(tmp_path)])
     assert len(history) == 2
     for row in history:  # the fixed 0.8 / 0.2 split of d, whatever its sign
         assert row["share/0"] == pytest.approx(0.8) and row["share/1"] == pytest.approx(0.2)
@@ -53,8 +35,8 @@ def test_compose_recipe(tmp_path):
     policy.load_state_dict(saved["policy"])
 
 
-def test_spacing_cost_transform_matches_the_stretch_and_sums_per_episode():
-    extend = load("extend_loss")
+def test_spacing_cost_transform_matches_the_stretch_and_sums_per_episode(load_example):
+    extend = load_example("extend_loss")
     env = make_env("gate", num_envs=3, seed=0, max_steps=5, num_threads=1)
     anchors = torch.as_tensor(env.base_env.team.anchors())
     env.append_transform(extend.SpacingCost(torch.cdist(anchors, anchors), tolerance=0.002,
@@ -77,11 +59,11 @@ def test_spacing_cost_transform_matches_the_stretch_and_sums_per_episode():
     torch.testing.assert_close(nxt["agents", "cost"][..., 0, :], paper)
 
 
-def test_extend_loss(tmp_path):
+def test_extend_loss(tmp_path, load_example, read_json):
     # an unreachable spacing limit and a slack paper limit: only the spacing multipliers rise
     argv = ["--smoke", "--run-dir", str(tmp_path), "--spacing-limit", "-50", "--cost-limit",
             "1000"]
-    result, history = load("extend_loss").main(argv)
+    result, history = load_example("extend_loss").main(argv)
     last = history[-1]
     for i in range(2):
         assert last[f"agents/lagrange_multiplier_spacing/{i}"] > 0
@@ -100,8 +82,8 @@ def test_extend_loss(tmp_path):
     assert TABLE_KEYS <= set(read_json(tmp_path / "eval.json"))
 
 
-def test_three_robots(tmp_path):
-    result, trainer = load("three_robots").main(["--smoke", "--run-dir", str(tmp_path)])
+def test_three_robots(tmp_path, load_example, read_json):
+    result, trainer = load_example("three_robots").main(["--smoke", "--run-dir", str(tmp_path)])
     assert trainer.policy.n_agents == 3 and len(trainer.update.losses) == 3
     assert len(trainer.history) == 4
     for row in trainer.history:  # three budgets on the simplex of d
@@ -118,8 +100,8 @@ def test_three_robots(tmp_path):
     assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "config.json").is_file()
 
 
-def test_collision_penalty_becomes_a_cost():
-    other = load("other_env")
+def test_collision_penalty_becomes_a_cost(load_example):
+    other = load_example("other_env")
     transform = other.CollisionPenaltyAsCost("agents")
     reward = torch.tensor([[0.5], [0.5]]).expand(2, 2, 1).clone()
     penalty = torch.tensor([[-2.0], [0.0]]).expand(2, 2, 1).clone()  # env 0: two contacts
@@ -134,9 +116,9 @@ def test_collision_penalty_becomes_a_cost():
         [[4.0], [0.0]]).expand(2, 2, 1))
 
 
-def test_other_env_vmas(tmp_path):
+def test_other_env_vmas(tmp_path, load_example, read_json):
     pytest.importorskip("vmas", reason="the VMAS example needs `pip install vmas`")
-    result, history = load("other_env").main(["--smoke", "--run-dir", str(tmp_path)])
+    result, history = load_example("other_env").main(["--smoke", "--run-dir", str(tmp_path)])
     assert {"passed_rate", "collision_rate", "episode_reward", "episode_cost"} <= set(
         read_json(tmp_path / "eval.json"))
     assert 0 <= result["collision_rate"] <= 100 and result["episode_cost"] >= 0

@@ -16,8 +16,6 @@ from torchrl_collab.objectives import (
     episode_to_step_budget,
 )
 
-torch.set_num_threads(1)
-
 
 def agent_data(n=64, obs_dim=4, act_dim=2, seed=0):
     """An actor, and data it collected before its parameters moved (so ratios differ from 1)."""

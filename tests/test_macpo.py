@@ -12,8 +12,6 @@ from torchrl_collab.modules import AgentView, MultiAgentPolicy, make_actor, make
 from torchrl_collab.objectives import MACPOUpdate, conjugate_gradient, cpo_direction
 from torchrl_collab.objectives.synthetic import synthetic_team_batch
 
-torch.set_num_threads(1)
-
 OBS, STATE, ACT = 5, 6, 3
 
 

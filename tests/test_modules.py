@@ -17,8 +17,6 @@ from torchrl_collab.modules import (
 )
 from torchrl_collab.objectives import SequentialHAPPOUpdate
 
-torch.set_num_threads(1)
-
 
 class MockTeamEnv(EnvBase):
     """A team of point robots: the TransportEnv key layout, trivial dynamics.

@@ -1,6 +1,5 @@
 """A smoke of every recipe with a tiny budget, evaluate.py on its checkpoint, and kill-and-resume."""
 
-import importlib.util
 import json
 import os
 import signal
@@ -18,20 +17,13 @@ TINY = ["--num-envs", "4", "--rollout-steps", "25", "--total-frames", "200", "--
 TABLE_KEYS = {"collision_rate", "arrival_rate", "straightness", "time_s", "trials", "scene"}
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.parametrize("recipe, method", [
     ("gate_safe_happo", "safe_happo"), ("gate_uca", "uca"), ("gate_happo", "happo"),
     ("gate_mappo", "mappo"), ("gate_macpo", "macpo"),
 ])
-def test_recipe_smoke(recipe, method, tmp_path, capsys):
+def test_recipe_smoke(recipe, method, tmp_path, capsys, load_recipe):
     run = tmp_path / method
-    _load(recipe).main(TINY + ["--run-dir", str(run)])
+    load_recipe(recipe).main(TINY + ["--run-dir", str(run)])
     assert "|" in capsys.readouterr().out  # the Table II row
     config = json.loads((run / "config.json").read_text())
     assert config["method"] == method and config["num_envs"] == 4
@@ -47,19 +39,19 @@ def test_recipe_smoke(recipe, method, tmp_path, capsys):
         assert saved["history"][-1]["share/0"] == pytest.approx(0.5)
 
 
-def test_evaluate_reads_a_checkpoint(tmp_path, capsys):
+def test_evaluate_reads_a_checkpoint(tmp_path, capsys, load_recipe):
     run = tmp_path / "run"
-    _load("gate_happo").main(TINY + ["--run-dir", str(run), "--total-frames", "100"])
+    load_recipe("gate_happo").main(TINY + ["--run-dir", str(run), "--total-frames", "100"])
     out = tmp_path / "eval.json"
-    _load("evaluate").main(["--checkpoint", str(run / "checkpoint.pt"), "--trials", "3",
+    load_recipe("evaluate").main(["--checkpoint", str(run / "checkpoint.pt"), "--trials", "3",
                             "--seed", "5", "--json", str(out), "--scene", "gate_narrow"])
     row = json.loads(out.read_text())
     assert row["trials"] == 3 and row["scene"] == "gate_narrow" and TABLE_KEYS <= set(row)
     assert "| happo |" in capsys.readouterr().out
 
 
-def test_bad_flags_exit_with_a_clear_message(capsys):
-    recipe = _load("gate_safe_happo")
+def test_bad_flags_exit_with_a_clear_message(capsys, load_recipe):
+    recipe = load_recipe("gate_safe_happo")
     with pytest.raises(SystemExit):
         recipe.main(["--num-envs", "0"])
     assert "--num-envs must be >= 1" in capsys.readouterr().err
@@ -71,8 +63,8 @@ def test_bad_flags_exit_with_a_clear_message(capsys):
     assert "no config.json" in capsys.readouterr().err
 
 
-def test_compare_writes_table_and_figure(tmp_path):
-    rows = _load("compare").main(["--methods", "safe_happo", "happo", "--out-dir",
+def test_compare_writes_table_and_figure(tmp_path, load_recipe):
+    rows = load_recipe("compare").main(["--methods", "safe_happo", "happo", "--out-dir",
                                   str(tmp_path)] + TINY)
     assert set(rows) == {"safe_happo", "happo"}
     assert (tmp_path / "table2.md").read_text().count("\n") == 4
@@ -83,6 +75,7 @@ def _iterations(run: Path):
     return [r["iteration"] for r in torch.load(run / "checkpoint.pt", weights_only=False)["history"]]
 
 
+@pytest.mark.slow
 def test_kill_and_resume_loses_at_most_one_iteration(tmp_path):
     run = tmp_path / "run"
     args = ["--num-envs", "4", "--rollout-steps", "25", "--total-frames", "1000",

@@ -15,8 +15,6 @@ from torchrl_collab.objectives import (
 from torchrl_collab.objectives.synthetic import synthetic_team_batch
 from torchrl_collab.training import flatten_diagnostics
 
-torch.set_num_threads(1)
-
 OBS, STATE, ACT = 5, 6, 3
 
 
