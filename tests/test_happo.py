@@ -108,6 +108,15 @@ def test_lagrangian_hybrid_advantage(rescale):
     for key, value in out.items():
         if not key.startswith("loss_"):
             assert not value.requires_grad, key
+    # without the per-call L_C the rest is unchanged (SequentialHAPPOUpdate measures its own)
+    quiet = HAPPOLoss(actor, lagrangian=True, multiplier_init=lam, rescale_advantage=rescale,
+                      report_cost_surrogate=False)
+    quiet.set_budget(3.0)
+    out, out_quiet = ours(td), quiet(td)  # (td's advantage is the hybrid one by now)
+    assert "cost_surrogate" not in out_quiet.keys() and "cost_surrogate" not in quiet.out_keys
+    assert set(out.keys()) - set(out_quiet.keys()) == {"cost_surrogate"}
+    for key in out_quiet.keys():
+        torch.testing.assert_close(out_quiet[key], out[key])
 
 
 def test_multiplier_rises_over_budget_falls_to_zero_not_below():

@@ -125,6 +125,11 @@ class HAPPOLoss(ClipPPOLoss):
         extra_costs (sequence of str): names of constraints beside the
             paper's cost, each with its own multiplier (same ``multiplier_*``
             options) and budget. Defaults to ``()``.
+        report_cost_surrogate (bool): with ``lagrangian``, return this call's
+            ``cost_surrogate`` (it costs one more actor pass, without gradient, to
+            recompute the ratio). Defaults to ``True``;
+            :class:`~torchrl_collab.objectives.SequentialHAPPOUpdate` turns it
+            off, as it measures ``L_C`` on the whole batch after the agent's steps.
         functional (bool): as in ClipPPOLoss. Defaults to ``True``.
         reduction (str): as in ClipPPOLoss. Defaults to ``"mean"``.
 
@@ -136,8 +141,9 @@ class HAPPOLoss(ClipPPOLoss):
     ``kl_approx``, ``entropy``, ``ESS``, ``max_ratio``, ``mean_ratio``,
     ``factor_mean`` / ``factor_min`` / ``factor_max`` and, when
     ``lagrangian``, ``lagrange_multiplier``, ``budget`` (episode units),
-    ``budget_per_step`` and ``cost_surrogate`` (this call's ``L_C``), and the
-    same four suffixed ``"_<name>"`` for each of ``extra_costs``.
+    ``budget_per_step`` and ``cost_surrogate`` (this call's ``L_C``; not with
+    ``report_cost_surrogate=False``), and the same suffixed ``"_<name>"`` for
+    each of ``extra_costs``.
 
     Example:
         >>> import torch
@@ -204,6 +210,7 @@ class HAPPOLoss(ClipPPOLoss):
         rescale_advantage: bool = True,
         cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
         extra_costs: Sequence[str] = (),
+        report_cost_surrogate: bool = True,
         functional: bool = True,
         reduction: str | None = None,
         samples_mc_entropy: int = 1,
@@ -235,6 +242,7 @@ class HAPPOLoss(ClipPPOLoss):
         self.episode_length: float | None = None  # set with each budget
         self.rescale_advantage = rescale_advantage
         self.cost_surrogate_type = cost_surrogate_type
+        self.report_cost_surrogate = bool(report_cost_surrogate)
         self.multiplier = LagrangeMultiplier(
             init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max,
             max_step=multiplier_max_step,
@@ -288,11 +296,11 @@ class HAPPOLoss(ClipPPOLoss):
             ]
             if self.entropy_bonus:
                 keys += ["entropy", "loss_entropy"]
+            per_constraint = ["lagrange_multiplier", "budget", "budget_per_step"]
+            if self.report_cost_surrogate:
+                per_constraint.append("cost_surrogate")
             for name in self.constraint_names:
-                keys += [
-                    constraint_key(k, name)
-                    for k in ("lagrange_multiplier", "budget", "budget_per_step", "cost_surrogate")
-                ]
+                keys += [constraint_key(k, name) for k in per_constraint]
             return keys
         return self._custom_out_keys
 
@@ -521,17 +529,18 @@ class HAPPOLoss(ClipPPOLoss):
             td_out.set("factor_min", fmin)
             td_out.set("factor_max", fmax)
             if self.lagrangian:
-                ratio = self.ratio(tensordict)
+                ratio = self.ratio(tensordict) if self.report_cost_surrogate else None
                 budgets = self.budgets
                 per_step = episode_to_step_budget(budgets, self.gamma, self.episode_length)
                 for k, name in enumerate(self.constraint_names):
                     td_out.set(constraint_key("lagrange_multiplier", name), lambdas[k].clone())
                     td_out.set(constraint_key("budget", name), budgets[k].clone())
                     td_out.set(constraint_key("budget_per_step", name), per_step[k].clone())
-                    td_out.set(
-                        constraint_key("cost_surrogate", name),
-                        self.cost_surrogate(
-                            ratio, factor, raw_cost_advs[k], expand_mask(mask, ratio)
-                        ),
-                    )
+                    if ratio is not None:
+                        td_out.set(
+                            constraint_key("cost_surrogate", name),
+                            self.cost_surrogate(
+                                ratio, factor, raw_cost_advs[k], expand_mask(mask, ratio)
+                            ),
+                        )
         return td_out

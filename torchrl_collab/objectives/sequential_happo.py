@@ -172,6 +172,8 @@ class SequentialHAPPOUpdate(SequentialUpdate):
                 rescale_advantage=rescale_advantage,
                 cost_surrogate_type=cost_surrogate_type,
                 extra_costs=tuple(self.extra_cost_critics) if lagrangian else (),
+                # L_C is measured on the whole batch after the agent's steps (forward)
+                report_cost_surrogate=False,
                 # the loss uses the actor's own parameters: one optimiser per agent
                 functional=False,
             )
