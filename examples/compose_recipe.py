@@ -16,6 +16,11 @@ Here it is written out, so you can see what each object does and swap any of the
 Each iteration: collect -> J_R, J_C from the episodes that ended -> d = u - J_C ->
 budgets c_i = share_i * d -> update(batch, budgets) -> log.
 
+The loop is written out once here on purpose. The same objects run under the library's
+``Trainer`` (logging, atomic checkpoints, ``--resume``, rollback on divergence, evaluation,
+figures) with ``Trainer(config, env, policy, update, allocator=allocator).train()``; for an
+env other than the transport env, give it an ``EnvAdapter`` (``examples/other_env.py``).
+
     python examples/compose_recipe.py                      # 3M frames, 300 envs: ~10 min*
     python examples/compose_recipe.py --total-frames 600000 --num-envs 100
     python examples/compose_recipe.py --smoke              # seconds: checks that it runs
@@ -37,7 +42,8 @@ from torchrl_collab.allocation import FixedAllocator
 from torchrl_collab.envs import make_env
 from torchrl_collab.evaluation import evaluate
 from torchrl_collab.modules import make_agent_actors, make_critic
-from torchrl_collab.objectives import SequentialHAPPOUpdate, flatten_diagnostics
+from torchrl_collab.objectives import SequentialHAPPOUpdate
+from torchrl_collab.training import flatten_diagnostics
 
 # Short episodes in the smoke run, so that some end within its two batches.
 SMOKE = dict(total_frames=256, num_envs=8, rollout_steps=16, max_steps=12, eval_trials=2,

@@ -8,7 +8,13 @@ Safe Reinforcement Learning". Each iteration (see ``Trainer.iteration``):
 3. the EI allocator observes ``F = w1 J_R - w2 J_C`` for the previous split and
    proposes the next one; budgets ``c_i = share_i * (u - J_C)``;
 4. agents in a random order, each with the factor of those before it, maximise
-   ``A_R - lambda_i A_C`` (clipped); ``lambda_i <- max(0, lambda_i + alpha (L_C^i - c_i))``;
+   ``(A_R - lambda_i A_C) / (1 + lambda_i)`` (clipped); then each multiplier moves with
+   its agent's per-step cost surrogate ``L_C^i`` against the per-step budget ``c_i / H``:
+   ``lambda_i <- clamp(lambda_i + clamp(alpha (L_C^i - c_i / H), -s, s), 0, lambda_max)``
+   with ``alpha`` ``--lagrangian-lr``, the bounded step ``s`` ``--lagrangian-max-step``
+   (0: unbounded, the paper's update) and the cap ``lambda_max`` ``--lagrangian-max``;
+   ``H = (1 - gamma^L) / (1 - gamma)`` at the batch's mean episode length ``L``
+   (``--budget-horizon discounted``, or no episode ended: ``H = 1 / (1 - gamma)``);
    then both critics.
 
     python recipes/gate_safe_happo.py                     # the defaults solve the gate
@@ -16,10 +22,10 @@ Safe Reinforcement Learning". Each iteration (see ``Trainer.iteration``):
     python recipes/gate_safe_happo.py --resume runs/safe_happo_gate_s0
 """
 
-from torchrl_collab.allocation import EIAllocator
 from torchrl_collab.training import (
     TrainConfig,
     Trainer,
+    build_allocator,
     build_env,
     build_policy_and_update,
     parse_config,
@@ -30,10 +36,8 @@ def main(argv=None):
     config = parse_config(argv, description=__doc__, defaults=TrainConfig(method="safe_happo"))
     env = build_env(config)  # TransportEnv + r_f, r_d, c_m, c_c + episode metrics
     policy, update = build_policy_and_update(config, env)  # SequentialHAPPOUpdate(lagrangian)
-    allocator = EIAllocator(
-        env.base_env.n_agents, window=config.allocator_window, min_share=config.min_share,
-        acquisition=config.acquisition, reward_weight=config.reward_weight,
-        cost_weight=config.cost_weight, seed=config.seed)
+    # EIAllocator(window, min_share, acquisition, reward_weight, cost_weight, seed) from config
+    allocator = build_allocator(config, env.base_env.n_agents)
     result = Trainer(config, env, policy, update, allocator=allocator).train()
     print(result.markdown("safe HAPPO + EI allocation (ours)"))
 

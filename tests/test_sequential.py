@@ -10,12 +10,10 @@ from torchrl_collab.objectives import (
     MAPPOUpdate,
     SequentialHAPPOUpdate,
     effective_horizon,
-    flatten_diagnostics,
     make_mappo_modules,
 )
 from torchrl_collab.objectives.synthetic import synthetic_team_batch
-
-torch.set_num_threads(1)
+from torchrl_collab.training import flatten_diagnostics
 
 OBS, STATE, ACT = 5, 6, 3
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -10,7 +11,7 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 from torch import nn
-from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives import AUTO_LOSS_MASK_KEYS, ClipPPOLoss
 
 from torchrl_collab.objectives._utils import (
     check_positive,
@@ -51,7 +52,12 @@ class HAPPOLoss(ClipPPOLoss):
     their new-to-old ratios (detached, never clipped; ``M = 1`` for the
     first). As ``M > 0``, this is :class:`~torchrl.objectives.ClipPPOLoss` run
     on the advantage ``M * A``, which is how it is computed: everything else
-    (ratio, clipping, entropy, masks, reductions, diagnostics) is TorchRL's.
+    (ratio, clipping, entropy, masks, reductions, diagnostics) is TorchRL's,
+    through its public surface only: the advantage is standardised and
+    factor-weighted here and handed to ``ClipPPOLoss.forward`` with TorchRL's
+    own standardisation off, and the per-sample ratio the cost surrogate needs
+    is recomputed from the actor's log-probabilities (``get_dist``), not read
+    from TorchRL's internals.
     The loss reads one agent's entries: see
     :class:`~torchrl_collab.modules.AgentView` and
     :class:`~torchrl_collab.objectives.SequentialHAPPOUpdate`, which builds
@@ -65,8 +71,9 @@ class HAPPOLoss(ClipPPOLoss):
 
     (``hat``: standardised) with ``lambda_i >= 0`` the agent's own multiplier,
     updated after the agent's epochs by :meth:`update_multiplier` with the
-    agent's cost surrogate against its budget ``c_i`` (see
-    :mod:`torchrl_collab.objectives.lagrangian` for the units). The
+    agent's cost surrogate ``L_C^i`` against its per-step budget ``c_i / H``
+    (residual ``L_C^i - c_i / H``; see :mod:`torchrl_collab.objectives.lagrangian`
+    for the units). The
     ``1 / (1 + lambda)`` rescaling (``rescale_advantage``) is a positive
     factor, so it leaves the maximiser of the Lagrangian for a given lambda
     unchanged; it keeps the advantage scale, hence the step size and the
@@ -99,7 +106,10 @@ class HAPPOLoss(ClipPPOLoss):
         normalize_advantage (bool): standardise the reward (and cost)
             advantage over the valid entries of each call, before the factor
             weighting (HARL standardises over the whole batch: the same with
-            one minibatch). Defaults to ``True``.
+            one minibatch). Defaults to ``True``. Kept as
+            :attr:`standardize_advantage`; ClipPPOLoss's own
+            ``normalize_advantage`` stays ``False``, so the factor-weighted
+            advantage is not standardised a second time.
         lagrangian (bool): add the per-agent Lagrangian term. Defaults to ``False``.
         gamma (float): discount, used to convert the budget to per-step
             units. Defaults to ``0.99``.
@@ -115,6 +125,11 @@ class HAPPOLoss(ClipPPOLoss):
         extra_costs (sequence of str): names of constraints beside the
             paper's cost, each with its own multiplier (same ``multiplier_*``
             options) and budget. Defaults to ``()``.
+        report_cost_surrogate (bool): with ``lagrangian``, return this call's
+            ``cost_surrogate`` (it costs one more actor pass, without gradient, to
+            recompute the ratio). Defaults to ``True``;
+            :class:`~torchrl_collab.objectives.SequentialHAPPOUpdate` turns it
+            off, as it measures ``L_C`` on the whole batch after the agent's steps.
         functional (bool): as in ClipPPOLoss. Defaults to ``True``.
         reduction (str): as in ClipPPOLoss. Defaults to ``"mean"``.
 
@@ -126,8 +141,9 @@ class HAPPOLoss(ClipPPOLoss):
     ``kl_approx``, ``entropy``, ``ESS``, ``max_ratio``, ``mean_ratio``,
     ``factor_mean`` / ``factor_min`` / ``factor_max`` and, when
     ``lagrangian``, ``lagrange_multiplier``, ``budget`` (episode units),
-    ``budget_per_step`` and ``cost_surrogate`` (this call's ``L_C``), and the
-    same four suffixed ``"_<name>"`` for each of ``extra_costs``.
+    ``budget_per_step`` and ``cost_surrogate`` (this call's ``L_C``; not with
+    ``report_cost_surrogate=False``), and the same suffixed ``"_<name>"`` for
+    each of ``extra_costs``.
 
     Example:
         >>> import torch
@@ -143,7 +159,9 @@ class HAPPOLoss(ClipPPOLoss):
         >>> data["factor"] = torch.ones(16, 1)
         >>> out = loss(data)
         >>> (out["loss_objective"] + out["loss_entropy"]).backward()
-        >>> lam = loss.update_multiplier(torch.tensor(0.3))  # L_C above (1 - gamma) * 5
+        >>> loss.budget_per_step  # c_i / H; no episode length given: H = 1 / (1 - gamma) = 100
+        tensor(0.0500)
+        >>> lam = loss.update_multiplier(torch.tensor(0.3))  # 0 + 1.0 * (0.3 - 0.05)
         >>> round(lam.item(), 4)
         0.25
 
@@ -159,6 +177,8 @@ class HAPPOLoss(ClipPPOLoss):
         tensor([0.0000, 0.2900])
     """
 
+    # Extending the parent's _AcceptedKeys is TorchRL's documented way to add keys to
+    # set_keys() / tensor_keys (see LossModule's docstring).
     @dataclass
     class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
         """ClipPPOLoss's keys plus the cost advantage and the correction factor.
@@ -190,6 +210,7 @@ class HAPPOLoss(ClipPPOLoss):
         rescale_advantage: bool = True,
         cost_surrogate_type: Literal["marginal", "weighted"] = "marginal",
         extra_costs: Sequence[str] = (),
+        report_cost_surrogate: bool = True,
         functional: bool = True,
         reduction: str | None = None,
         samples_mc_entropy: int = 1,
@@ -208,16 +229,20 @@ class HAPPOLoss(ClipPPOLoss):
             clip_epsilon=clip_epsilon,
             entropy_coeff=entropy_coeff,
             critic_coeff=None,
-            normalize_advantage=normalize_advantage,
+            # forward() standardises before the factor weighting; ClipPPOLoss must not
+            # standardise M * A again
+            normalize_advantage=False,
             functional=functional,
             reduction=reduction,
             samples_mc_entropy=samples_mc_entropy,
         )
+        self.standardize_advantage = bool(normalize_advantage)
         self.lagrangian = lagrangian
         self.gamma = float(gamma)
         self.episode_length: float | None = None  # set with each budget
         self.rescale_advantage = rescale_advantage
         self.cost_surrogate_type = cost_surrogate_type
+        self.report_cost_surrogate = bool(report_cost_surrogate)
         self.multiplier = LagrangeMultiplier(
             init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max,
             max_step=multiplier_max_step,
@@ -237,21 +262,27 @@ class HAPPOLoss(ClipPPOLoss):
         )
         if self.extra_costs:  # only then: single-constraint state dicts keep their keys
             self.register_buffer("extra_budgets", torch.zeros(len(self.extra_costs)))
-        self._last_log_weight = None
-        # ClipPPOLoss listed its in_keys before the Lagrangian options existed
-        self._set_in_keys()
+        self._custom_out_keys: list | None = None
 
     # -- keys -----------------------------------------------------------------
 
-    def _set_in_keys(self):
-        super()._set_in_keys()
+    @property
+    def in_keys(self):
+        """ClipPPOLoss's in_keys plus the advantage, the factor and each cost advantage.
+
+        Computed from :attr:`tensor_keys` on every access, so :meth:`set_keys` is reflected.
+        """
         keys = [self.tensor_keys.advantage, self.tensor_keys.factor]
         keys += [self._cost_advantage_key(name) for name in self.constraint_names]
-        self._in_keys = list(dict.fromkeys([*self._in_keys, *keys]))
+        return list(dict.fromkeys([*super().in_keys, *keys]))
+
+    @in_keys.setter
+    def in_keys(self, values):
+        ClipPPOLoss.in_keys.fset(self, values)
 
     @property
     def out_keys(self):
-        if self._out_keys is None:
+        if self._custom_out_keys is None:
             keys = [
                 "loss_objective",
                 "clip_fraction",
@@ -265,17 +296,17 @@ class HAPPOLoss(ClipPPOLoss):
             ]
             if self.entropy_bonus:
                 keys += ["entropy", "loss_entropy"]
+            per_constraint = ["lagrange_multiplier", "budget", "budget_per_step"]
+            if self.report_cost_surrogate:
+                per_constraint.append("cost_surrogate")
             for name in self.constraint_names:
-                keys += [
-                    constraint_key(k, name)
-                    for k in ("lagrange_multiplier", "budget", "budget_per_step", "cost_surrogate")
-                ]
-            self._out_keys = keys
-        return self._out_keys
+                keys += [constraint_key(k, name) for k in per_constraint]
+            return keys
+        return self._custom_out_keys
 
     @out_keys.setter
     def out_keys(self, values):
-        self._out_keys = values
+        self._custom_out_keys = values
 
     # -- Lagrangian -----------------------------------------------------------
 
@@ -330,8 +361,10 @@ class HAPPOLoss(ClipPPOLoss):
 
         With ``extra_costs``: one budget per constraint, a ``[n_constraints]``
         tensor (order of :attr:`constraint_names`) or ``{name: budget}``.
-        ``episode_length`` (mean steps per episode, ``None``: infinite) sets the
-        per-step conversion, see :func:`~torchrl_collab.objectives.effective_horizon`.
+        ``episode_length`` ``L`` (mean steps per episode, ``None``: endless) sets
+        the horizon ``H`` of the per-step bound ``c_i / H``:
+        ``H = (1 - gamma^L) / (1 - gamma)``, or ``1 / (1 - gamma)`` for ``None``
+        (:func:`~torchrl_collab.objectives.effective_horizon`).
         """
         self.episode_length = episode_length
         budget = self._per_constraint(budget, "budget")
@@ -343,19 +376,43 @@ class HAPPOLoss(ClipPPOLoss):
 
     @property
     def budget_per_step(self) -> torch.Tensor:
-        """``budget / H``: the bound on the per-step cost surrogate (``H = 1/(1-gamma)`` for
-        endless episodes)."""
+        """``c_i / H``, the bound on the per-step cost surrogate, with ``H`` the horizon of
+        :meth:`set_budget` (``(1 - gamma^L) / (1 - gamma)``; ``1 / (1 - gamma)`` for endless
+        episodes)."""
         return episode_to_step_budget(self.budget, self.gamma, self.episode_length)
 
     def update_multiplier(self, cost_surrogate_value: torch.Tensor) -> torch.Tensor:
-        """``lambda_i <- clamp(lambda_i + alpha (L_C^i - (1 - gamma) c_i), 0, max)``; returns it."""
+        """Move ``lambda_i`` with the residual ``L_C^i - c_i / H``; returns the new value.
+
+        ``lambda_i <- clamp(lambda_i + clamp(alpha (L_C^i - c_i / H), -s, s), 0, lambda_max)``
+        with ``alpha = multiplier_lr``, ``s = multiplier_max_step`` (no bound if
+        ``None``), ``lambda_max = multiplier_max`` (no cap if ``None``) and ``c_i / H``
+        :attr:`budget_per_step`. A non-finite ``L_C^i`` leaves ``lambda_i`` unchanged.
+
+        Example:
+            >>> from torchrl_collab.modules import make_actor
+            >>> loss = HAPPOLoss(make_actor(4, 2), lagrangian=True, gamma=0.99,
+            ...                  multiplier_lr=3.0, multiplier_max_step=0.05)
+            >>> loss.set_budget(5.0, episode_length=30)  # H = (1 - 0.99^30) / 0.01 = 26.03
+            >>> round(loss.budget_per_step.item(), 4)
+            0.1921
+            >>> round(loss.update_multiplier(torch.tensor(0.2)).item(), 4)  # 3 * (0.2 - 0.1921)
+            0.0237
+            >>> round(loss.update_multiplier(torch.tensor(0.5)).item(), 4)  # 0.92, bounded: + 0.05
+            0.0737
+            >>> round(loss.update_multiplier(torch.tensor(0.0)).item(), 4)  # -0.58, bounded: - 0.05
+            0.0237
+            >>> loss.update_multiplier(torch.tensor(-1.0)).item()  # - 0.05, projected onto >= 0
+            0.0
+        """
         return self.multiplier.update(cost_surrogate_value - self.budget_per_step)
 
     def update_multipliers(self, cost_surrogates) -> torch.Tensor:
         """Move every constraint's multiplier with its own residual; returns them all.
 
-        ``lambda_{i,k} <- clamp(lambda_{i,k} + alpha (L_{C_k}^i - (1 - gamma) c_{i,k}), 0,
-        max)``, with ``cost_surrogates`` the per-step ``L_{C_k}^i``, a
+        ``lambda_{i,k} <- clamp(lambda_{i,k} + clamp(alpha (L_{C_k}^i - c_{i,k} / H), -s, s),
+        0, lambda_max)`` (the rule of :meth:`update_multiplier`, one horizon ``H`` for
+        every constraint), with ``cost_surrogates`` the per-step ``L_{C_k}^i``, a
         ``[n_constraints]`` tensor (order of :attr:`constraint_names`) or
         ``{name: L}``. Returns ``[n_constraints]``.
         """
@@ -375,9 +432,22 @@ class HAPPOLoss(ClipPPOLoss):
 
     # -- forward --------------------------------------------------------------
 
+    def _mask_keys(self) -> tuple[NestedKey, ...]:
+        """The entries :attr:`loss_mask_key` names: ``"auto"`` is TorchRL's ``AUTO_LOSS_MASK_KEYS``.
+
+        The same rule ``ClipPPOLoss`` applies to its reductions, read from the
+        public ``loss_mask_key`` and ``AUTO_LOSS_MASK_KEYS``.
+        """
+        key = self.loss_mask_key
+        if key is None:
+            return ()
+        if isinstance(key, str) and key == "auto":
+            return tuple(AUTO_LOSS_MASK_KEYS)
+        return (key,)
+
     def _valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         mask = None
-        for key in self._loss_mask_keys():
+        for key in self._mask_keys():
             m = tensordict.get(key, None)
             if m is not None:
                 m = (
@@ -388,15 +458,24 @@ class HAPPOLoss(ClipPPOLoss):
                 mask = m if mask is None else mask & m
         return mask
 
-    def _maybe_normalize_advantage(self, advantage, tensordict, *, update_norm):
-        # forward() standardises before the factor weighting; the parent
-        # must not standardise M * A again.
-        return advantage
+    @torch.no_grad()
+    def ratio(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``pi_theta(a | o) / pi_old(a | o)`` per sample, ``[*B, 1]``, without gradient.
 
-    def _log_weight(self, tensordict, adv_shape):
-        out = super()._log_weight(tensordict, adv_shape)
-        self._last_log_weight = out[0].detach()
-        return out
+        ``pi_old`` is the log-probability at ``tensor_keys.sample_log_prob``; ``pi_theta``
+        the actor's (its parameters as the loss holds them) at ``tensor_keys.action``:
+        the ratio ClipPPOLoss clips, recomputed through the actor's public ``get_dist``.
+        """
+        params = (
+            self.actor_network_params.to_module(self.actor_network)
+            if self.functional
+            else contextlib.nullcontext()
+        )
+        with params:
+            dist = self.actor_network.get_dist(tensordict)
+        log_prob = dist.log_prob(tensordict.get(self.tensor_keys.action))
+        old_log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
+        return (log_prob - old_log_prob).unsqueeze(-1).exp()
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -409,7 +488,7 @@ class HAPPOLoss(ClipPPOLoss):
                 "(e.g. RewardCostGAE) and select this agent's entries."
             )
         mask = self._valid_mask(tensordict)
-        if self.normalize_advantage:
+        if self.standardize_advantage:
             advantage = masked_standardize(advantage, mask)
         raw_cost_advs = []
         if self.lagrangian:
@@ -424,7 +503,7 @@ class HAPPOLoss(ClipPPOLoss):
                 raw_cost_advs.append(raw_cost_adv)
                 cost_adv = (
                     masked_standardize(raw_cost_adv, mask)
-                    if self.normalize_advantage
+                    if self.standardize_advantage
                     else raw_cost_adv
                 )
                 advantage = advantage - lam * cost_adv
@@ -450,18 +529,18 @@ class HAPPOLoss(ClipPPOLoss):
             td_out.set("factor_min", fmin)
             td_out.set("factor_max", fmax)
             if self.lagrangian:
-                ratio = self._last_log_weight.exp()
+                ratio = self.ratio(tensordict) if self.report_cost_surrogate else None
                 budgets = self.budgets
                 per_step = episode_to_step_budget(budgets, self.gamma, self.episode_length)
                 for k, name in enumerate(self.constraint_names):
                     td_out.set(constraint_key("lagrange_multiplier", name), lambdas[k].clone())
                     td_out.set(constraint_key("budget", name), budgets[k].clone())
                     td_out.set(constraint_key("budget_per_step", name), per_step[k].clone())
-                    td_out.set(
-                        constraint_key("cost_surrogate", name),
-                        self.cost_surrogate(
-                            ratio, factor, raw_cost_advs[k], expand_mask(mask, ratio)
-                        ),
-                    )
-        self._last_log_weight = None
+                    if ratio is not None:
+                        td_out.set(
+                            constraint_key("cost_surrogate", name),
+                            self.cost_surrogate(
+                                ratio, factor, raw_cost_advs[k], expand_mask(mask, ratio)
+                            ),
+                        )
         return td_out

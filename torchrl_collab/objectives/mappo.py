@@ -13,6 +13,7 @@ from torchrl.objectives import ValueEstimators
 from torchrl.objectives.multiagent import MAPPOLoss
 
 from torchrl_collab.modules import _unbatched, make_critic, make_shared_actor
+from torchrl_collab.objectives._optim import guarded_step, mean_diagnostics
 from torchrl_collab.objectives._utils import check_int, check_positive, check_unit_interval
 from torchrl_collab.objectives.critic import minibatch_indices
 
@@ -29,6 +30,7 @@ def make_mappo_modules(
     state_key: NestedKey = "state",
     num_cells: Sequence[int] = (128, 128),
     activation_class: type[nn.Module] = nn.ReLU,
+    init_scale: float = 0.5,
 ) -> tuple[ProbabilisticTensorDictSequential, TensorDictModule]:
     """A shared-parameter actor and a per-agent-broadcast centralised critic, for MAPPOUpdate.
 
@@ -36,7 +38,8 @@ def make_mappo_modules(
     network as the HAPPO actors, one set of parameters for all agents); the
     critic is ``V(state)`` written at ``(group, "state_value")``
     ``[*B, n_agents, 1]``, the layout :class:`~torchrl.objectives.multiagent.MAPPOLoss`
-    and :class:`~torchrl.objectives.value.MultiAgentGAE` expect.
+    and :class:`~torchrl.objectives.value.MultiAgentGAE` expect. ``init_scale`` is the
+    actor's initial standard deviation, as in :func:`~torchrl_collab.modules.make_actor`.
     """
     if env is not None:
         observation_spec = _unbatched(env, "full_observation_spec")
@@ -54,6 +57,7 @@ def make_mappo_modules(
         group=g,
         num_cells=num_cells,
         activation_class=activation_class,
+        init_scale=init_scale,
     )
     critic = make_critic(
         state_dim=state_dim,
@@ -176,27 +180,14 @@ class MAPPOUpdate(nn.Module):
             ):
                 out = self.loss(data if idx is None else data[idx])
                 total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
-                if not bool(torch.isfinite(total)):
+                grad_norm = guarded_step(self.optimizer, params, total, self.max_grad_norm)
+                if grad_norm is None:
                     skipped += 1
                     continue
-                self.optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(
-                    params, self.max_grad_norm if self.max_grad_norm else float("inf")
-                )
-                if not bool(torch.isfinite(grad_norm)):
-                    skipped += 1
-                    self.optimizer.zero_grad(set_to_none=True)
-                    continue
-                self.optimizer.step()
                 out = out.detach()
-                out.set("grad_norm", grad_norm.detach())
+                out.set("grad_norm", grad_norm)
                 stats.append(out)
-        mean = (
-            {k: torch.stack([s.get(k) for s in stats]).float().mean() for k in stats[0].keys()}
-            if stats
-            else {}
-        )
+        mean = mean_diagnostics(stats) if stats else {}
         agent_keys = [
             "loss_objective",
             "loss_entropy",

@@ -1,5 +1,6 @@
 """Training plumbing shared by the recipes: config and flags, builders, the Trainer."""
 
+from torchrl_collab.training.adapters import EnvAdapter, EpisodeSumsAdapter, TransportEnvAdapter
 from torchrl_collab.training.builders import (
     ALLOCATORS,
     PENALTY_METHODS,
@@ -8,20 +9,25 @@ from torchrl_collab.training.builders import (
     build_policy_and_update,
 )
 from torchrl_collab.training.config import METHODS, TrainConfig, build_parser, parse_config
+from torchrl_collab.training.diagnostics import flatten_diagnostics
 from torchrl_collab.training.trainer import CHECKPOINT, Trainer, TrainingDiverged, train_method
 
 __all__ = [
     "ALLOCATORS",
     "CHECKPOINT",
+    "EnvAdapter",
+    "EpisodeSumsAdapter",
     "METHODS",
     "PENALTY_METHODS",
     "TrainConfig",
     "Trainer",
     "TrainingDiverged",
+    "TransportEnvAdapter",
     "build_allocator",
     "build_env",
     "build_parser",
     "build_policy_and_update",
+    "flatten_diagnostics",
     "parse_config",
     "train_method",
 ]

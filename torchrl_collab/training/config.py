@@ -10,15 +10,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from torchrl_collab.allocation.acquisition import ACQUISITIONS
+from torchrl_collab.envs.scenes import SCENES
+from torchrl_collab.envs.transport import ROBOTS
+from torchrl_collab.objectives.sequential import BUDGET_HORIZONS
+
 METHODS = ("safe_happo", "uca", "happo", "mappo", "macpo")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
-SCENE_NAMES = ("gate", "gate_narrow", "corridor", "forest")
-ROBOT_NAMES = ("planar", "go2")
-ACQUISITIONS = ("ei", "log_ei", "log_nei")
+SCENE_NAMES = tuple(SCENES)
+ROBOT_NAMES = ROBOTS
+TRACKINGS = ("ideal", "legged")
 
 
 @dataclass
@@ -54,7 +60,9 @@ class TrainConfig:
     seed: int = 0
     run_dir: str = field(default="", metadata={"help": "default: runs/<method>_<scene>_s<seed>"})
     resume: str = field(default="", metadata={"help": "continue the run in this directory"})
-    device: str = field(default="cpu", metadata={"help": "device of the networks"})
+    device: str = field(default="cpu", metadata={
+        "help": "device of the networks; only 'cpu' so far (the update builds its tensors on "
+                "the CPU)"})
     num_threads: int = field(default=0, metadata={"help": "MuJoCo threads (0: all CPUs)"})
     logger: str = field(default="csv", metadata={"help": f"one of {LOGGERS}"})
     eval_trials: int = field(default=100, metadata={"help": "trials of the final evaluation"})
@@ -74,8 +82,9 @@ class TrainConfig:
     lagrangian_max_step: float = field(default=0.05, metadata={
         "help": "bound on each lambda step (0: unbounded, the paper's update)"})
     budget_horizon: str = field(default="episode", metadata={
-        "help": "per-step conversion of budgets: 'episode' (mean episode length) or "
-                "'discounted' (1/(1-gamma))"})
+        "help": f"one of {BUDGET_HORIZONS}: the per-step budget is c_i / H with "
+                "H = (1-gamma^L)/(1-gamma) at the mean episode length L ('episode') or "
+                "H = 1/(1-gamma) ('discounted')"})
     cost_penalty: float = field(default=1.0, metadata={
         "help": "coefficient of the cost folded into the reward (happo, mappo)"})
 
@@ -90,7 +99,8 @@ class TrainConfig:
     gae_lambda: float = 0.95
     max_grad_norm: float = 10.0
     hidden: tuple[int, ...] = (128, 128)
-    init_log_std: float = -0.5
+    init_log_std: float = field(default=math.log(0.5), metadata={
+        "help": "log of the actors' initial standard deviation (log 0.5: std 0.5)"})
     target_kl: float = field(default=0.01, metadata={"help": "MACPO's KL bound"})
 
     def __post_init__(self):
@@ -99,12 +109,15 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field and its allowed values."""
         choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS,
-                   "robot": ROBOT_NAMES, "tracking": ("ideal", "legged"),
-                   "budget_horizon": ("episode", "discounted")}
+                   "budget_horizon": BUDGET_HORIZONS, "scene": SCENE_NAMES,
+                   "robot": ROBOT_NAMES, "tracking": TRACKINGS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{_flag(name)} must be one of {list(allowed)}, "
                                  f"got {getattr(self, name)!r}")
+        if self.device != "cpu":
+            raise ValueError(f"--device must be 'cpu' (networks and updates on other devices "
+                             f"are not supported yet), got {self.device!r}")
         positive_int = ("total_frames", "num_envs", "rollout_steps", "eval_trials",
                         "allocator_window", "epochs", "minibatches")
         for name in positive_int:
@@ -131,6 +144,8 @@ class TrainConfig:
             raise ValueError("--tracking legged makes planar bases follow commands as legs "
                              f"do; with --robot {self.robot} the legs are simulated, use "
                              "--tracking ideal")
+        if not math.isfinite(self.init_log_std):
+            raise ValueError(f"--init-log-std must be a finite number, got {self.init_log_std}")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"--hidden must be one or more sizes >= 1, got {self.hidden}")
 
