@@ -18,7 +18,6 @@ from torchrl_collab.envs.go2 import joint_names, leg_fk, leg_ik
 from torchrl_collab.envs.legged import TRUNK_HEIGHT, quat_rotate, quat_rotate_inverse, quat_yaw
 from torchrl_collab.envs.scenes import Obstacle, Region, TransportScene
 
-
 OPEN = TransportScene("open", (), Region((0.0, 0.0), (0.2, 0.2)), (50.0, 0.0), (-5, 5, -5, 5),
                       heading_range=(math.pi / 2, math.pi / 2), robot_yaw_range=(0.0, 0.0))
 

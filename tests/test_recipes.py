@@ -112,7 +112,7 @@ def test_kill_and_resume_loses_at_most_one_iteration(tmp_path):
 def test_planar_checkpoint_transfers_to_the_legged_team(tmp_path, capsys, load_recipe):
     """Sim-to-sim: evaluate a planar-trained policy on the Go2 team, and start a legged
     run from it (the fine-tuning recipe, up to its first iteration)."""
-    from torchrl_collab.training import Trainer, TrainConfig, build_env, build_policy_and_update
+    from torchrl_collab.training import TrainConfig, Trainer, build_env, build_policy_and_update
 
     planar = tmp_path / "planar"
     load_recipe("gate_safe_happo").main(TINY + ["--run-dir", str(planar), "--total-frames", "100"])
