@@ -213,6 +213,11 @@ class LeggedTeamModel:
         self._height = float(height)
 
     # ------------------------------------------------------------ reading
+    def pose(self, qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The trunks' planar position ``[B, n, 2]`` and yaw ``[B, n]``."""
+        B = qpos.shape[0]
+        return qpos[:, self.xy_q].view(B, -1, 2), quat_yaw(qpos[:, self.quat_q].view(B, -1, 4))
+
     def read(self, qpos: torch.Tensor, qvel: torch.Tensor):
         """Planar position ``[B, n, 2]``, yaw ``[B, n, 1]``, planar velocity ``[B, n, 2]``,
         yaw rate ``[B, n, 1]`` of the trunks and the payload's ``(x, y, yaw)`` ``[B, 3]``."""

@@ -278,6 +278,10 @@ class PlanarTeamModel:
         self.yaw_v = torch.tensor([vadr(f"robot{i}_yaw") for i in range(n)])
         self.payload_q = torch.tensor([qadr("payload_x"), qadr("payload_y"), qadr("payload_yaw")])
 
+    def pose(self, qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The robots' planar position ``[B, n, 2]`` and yaw ``[B, n]``."""
+        return qpos[:, self.xy_q].view(qpos.shape[0], -1, 2), qpos[:, self.yaw_q]
+
     def read(self, qpos: torch.Tensor, qvel: torch.Tensor):
         """Planar position ``[B, n, 2]``, yaw ``[B, n, 1]``, velocity ``[B, n, 2]``, yaw
         rate ``[B, n, 1]`` of the robots and the payload's ``(x, y, yaw)`` ``[B, 3]``."""

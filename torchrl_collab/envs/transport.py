@@ -367,8 +367,8 @@ class TransportEnv(EnvBase):
             bad = (~finite).nonzero().squeeze(-1).tolist()
             raise ValueError(f"non-finite ('agents', 'action') in envs {bad}")
         command = action.to("cpu", torch.float32).clamp(-self._command_high, self._command_high)
-        position, yaw, *_ = self.team_model.read(self._qpos, self._qvel)
-        yaw = yaw.squeeze(-1).to(torch.float32)
+        position, yaw = self.team_model.pose(self._qpos)
+        yaw = yaw.to(torch.float32)
         self.controller.apply(command)
         self._last_position.copy_(position)
 
