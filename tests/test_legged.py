@@ -337,3 +337,22 @@ def test_tracking_flag_builds_the_lagged_planar_team_and_refuses_legs():
         TrainConfig(robot="go2", tracking="legged")
     with pytest.raises(ValueError, match="--tracking must be one of"):
         TrainConfig(tracking="wheels")
+
+
+@pytest.mark.parametrize("adapter", [False, True])
+def test_unstable_legged_simulation_is_restored_flagged_and_spares_the_others(adapter):
+    controller = LocomotionPolicyController(_Constant(0.0)) if adapter else None
+    env = make_env(OPEN, num_envs=3, seed=0, robot="go2", num_threads=1, controller=controller)
+    td = env.reset()
+    env.base_env.batch.bind("qvel")[1, 0] = float("nan")
+    td.set(("agents", "action"), torch.zeros(3, 2, 3))
+    td, root = env.step_and_maybe_reset(td)
+    out = td["next"]
+    assert out["physics_failure"].squeeze(-1).tolist() == [False, True, False]
+    for key in out.keys(True, True):
+        if out[key].is_floating_point():
+            assert torch.isfinite(out[key]).all(), key
+    for _ in range(3):  # the failed env was reset; every env walks on
+        td, root = env.step_and_maybe_reset(root.set(("agents", "action"), torch.zeros(3, 2, 3)))
+        assert not td["next", "physics_failure"].any()
+        assert torch.isfinite(td["next", "agents", "observation"]).all()

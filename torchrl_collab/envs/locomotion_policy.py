@@ -137,9 +137,10 @@ class LocomotionPolicyController(JointPDController):
         B, n = self.num_envs, self.n_robots
         obs = self.observation().reshape(B * n, 45)
         action = torch.as_tensor(self.policy(obs), dtype=torch.float32).reshape(B, n, 12)
-        action = action.clamp(-self.clip_actions, self.clip_actions)
-        if not bool(torch.isfinite(action).all()):
-            raise ValueError("the locomotion policy returned a non-finite action")
+        # A simulation gone unstable gives a non-finite observation, hence action: hold the
+        # default pose there; the env restores and flags that simulation as a failure.
+        action = torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0).clamp(
+            -self.clip_actions, self.clip_actions)
         self._last_action = action
         ours = torch.empty_like(action)
         ours[..., self._order] = action
