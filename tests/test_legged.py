@@ -249,14 +249,23 @@ def test_policy_adapter_observation_layout():
     assert obs[..., 9:21].abs().max() < 1e-6
 
 
-def test_policy_adapter_runs_an_exported_torchscript_policy(tmp_path):
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
+@pytest.mark.parametrize("kind", ["torchscript", "export"])
+def test_policy_adapter_runs_an_exported_policy(tmp_path, kind):
+    """A policy file as robot_lab deployments ship them (TorchScript) or as torch.export."""
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(45, 16), torch.nn.Tanh(), torch.nn.Linear(16, 12))
     with torch.no_grad():
         net[-1].weight.mul_(0.01)
         net[-1].bias.zero_()
-    path = tmp_path / "walk.pt"
-    torch.jit.save(torch.jit.trace(net, torch.zeros(1, 45)), str(path))
+    if kind == "torchscript":
+        path = tmp_path / "walk.pt"
+        torch.jit.save(torch.jit.trace(net, torch.zeros(1, 45)), str(path))
+    else:
+        path = tmp_path / "walk.pt2"
+        batch = torch.export.Dim("batch", min=1)
+        torch.export.save(torch.export.export(net, (torch.zeros(4, 45),),
+                                              dynamic_shapes={"input": {0: batch}}), str(path))
     controller = LocomotionPolicyController(path, action_scale=(0.125, 0.25, 0.25))
     env = legged(num_envs=2, controller=controller)
     td = run(env, [0.3, 0.0, 0.0], steps=3)
