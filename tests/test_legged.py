@@ -250,7 +250,8 @@ def test_policy_adapter_observation_layout():
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
-@pytest.mark.parametrize("kind", ["torchscript", "export"])
+@pytest.mark.filterwarnings("ignore:You are using the legacy TorchScript-based ONNX export")
+@pytest.mark.parametrize("kind", ["torchscript", "export", "onnx"])
 def test_policy_adapter_runs_an_exported_policy(tmp_path, kind):
     """A policy file as robot_lab deployments ship them (TorchScript) or as torch.export."""
     torch.manual_seed(0)
@@ -261,6 +262,12 @@ def test_policy_adapter_runs_an_exported_policy(tmp_path, kind):
     if kind == "torchscript":
         path = tmp_path / "walk.pt"
         torch.jit.save(torch.jit.trace(net, torch.zeros(1, 45)), str(path))
+    elif kind == "onnx":
+        pytest.importorskip("onnxruntime", reason="the optional 'onnx' extra is not installed")
+        pytest.importorskip("onnx", reason="torch.onnx.export needs the onnx package")
+        path = tmp_path / "walk.onnx"
+        torch.onnx.export(net, (torch.zeros(4, 45),), str(path), input_names=["obs"],
+                          dynamic_axes={"obs": {0: "batch"}}, dynamo=False)
     else:
         path = tmp_path / "walk.pt2"
         batch = torch.export.Dim("batch", min=1)
