@@ -251,6 +251,7 @@ def test_policy_adapter_observation_layout():
 
 @pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
 @pytest.mark.filterwarnings("ignore:You are using the legacy TorchScript-based ONNX export")
+@pytest.mark.filterwarnings("ignore:The feature will be removed:DeprecationWarning")
 @pytest.mark.parametrize("kind", ["torchscript", "export", "onnx"])
 def test_policy_adapter_runs_an_exported_policy(tmp_path, kind):
     """A policy file as robot_lab deployments ship them (TorchScript) or as torch.export."""
