@@ -37,8 +37,9 @@ import time
 VMAS_REFERENCE = {300: 2500.0, 3000: 7000.0}
 
 
-def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str,
-            robot: str = "planar") -> dict:
+def measure(
+    num_envs: int, threads: int, rounds: int, steps: int, scene: str, robot: str = "planar"
+) -> dict:
     import numpy as np
     import torch
 
@@ -86,8 +87,13 @@ def measure(num_envs: int, threads: int, rounds: int, steps: int, scene: str,
         env_rates.append(env_round())
     raw_rate, env_rate = statistics.median(raw_rates), statistics.median(env_rates)
     return {
-        "num_envs": num_envs, "threads": threads, "frame_skip": base.frame_skip, "robot": robot,
-        "raw_steps_per_s": raw_rate, "env_steps_per_s": env_rate, "ratio": env_rate / raw_rate,
+        "num_envs": num_envs,
+        "threads": threads,
+        "frame_skip": base.frame_skip,
+        "robot": robot,
+        "raw_steps_per_s": raw_rate,
+        "env_steps_per_s": env_rate,
+        "ratio": env_rate / raw_rate,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -97,8 +103,12 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 30, 300, 3000])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=7)
-    parser.add_argument("--steps", type=int, default=None,
-                        help="steps per round (default: about 60k env-steps per round)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="steps per round (default: about 60k env-steps per round)",
+    )
     parser.add_argument("--scene", default="gate")
     parser.add_argument("--robot", default="planar", choices=["planar", "go2"])
     parser.add_argument("--json", default=None, help="also write the results to this file")
@@ -108,29 +118,50 @@ def main() -> None:
     if args.single:  # child process: one size, result as JSON on stdout
         steps = args.steps or max(20, min(400, 60_000 // args.sizes[0]))
         steps = steps if args.robot == "planar" or args.steps else max(5, steps // 10)
-        print(json.dumps(measure(args.sizes[0], args.threads, args.rounds, steps, args.scene,
-                                 args.robot)))
+        print(
+            json.dumps(
+                measure(args.sizes[0], args.threads, args.rounds, steps, args.scene, args.robot)
+            )
+        )
         return
 
     results = []
     for size in args.sizes:
-        cmd = [sys.executable, __file__, "--single", "--sizes", str(size), "--threads",
-               str(args.threads), "--rounds", str(args.rounds), "--scene", args.scene,
-               "--robot", args.robot]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--single",
+            "--sizes",
+            str(size),
+            "--threads",
+            str(args.threads),
+            "--rounds",
+            str(args.rounds),
+            "--scene",
+            args.scene,
+            "--robot",
+            args.robot,
+        ]
         if args.steps:
             cmd += ["--steps", str(args.steps)]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
 
-    print(f"robot={args.robot} scene={args.scene} threads={args.threads} frame_skip={results[0]['frame_skip']} "
-          f"rounds={args.rounds} (medians)")
-    print(f"{'envs':>6} {'raw MuJoCo/s':>13} {'make_env/s':>11} {'ratio':>6} "
-          f"{'x VMAS':>7} {'peak RSS MiB':>13}")
+    print(
+        f"robot={args.robot} scene={args.scene} threads={args.threads} frame_skip={results[0]['frame_skip']} "
+        f"rounds={args.rounds} (medians)"
+    )
+    print(
+        f"{'envs':>6} {'raw MuJoCo/s':>13} {'make_env/s':>11} {'ratio':>6} "
+        f"{'x VMAS':>7} {'peak RSS MiB':>13}"
+    )
     for r in results:
         vmas = VMAS_REFERENCE.get(r["num_envs"])
         vs = f"{r['env_steps_per_s'] / vmas:6.1f}x" if vmas else "      -"
-        print(f"{r['num_envs']:>6} {r['raw_steps_per_s']:>13.0f} {r['env_steps_per_s']:>11.0f} "
-              f"{r['ratio']:>6.2f} {vs:>7} {r['peak_rss_mib']:>13.0f}")
+        print(
+            f"{r['num_envs']:>6} {r['raw_steps_per_s']:>13.0f} {r['env_steps_per_s']:>11.0f} "
+            f"{r['ratio']:>6.2f} {vs:>7} {r['peak_rss_mib']:>13.0f}"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

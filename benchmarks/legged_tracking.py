@@ -21,7 +21,8 @@ achieved minus commanded.
    Errors are given over all steps and in steady state (the step right after a command
    change left out).
 3. **Falls** in ``--episodes`` random-command team episodes of 200 steps (rod-consistent
-   commands, the kind drawn per segment), and in as many with disagreeing commands.
+   commands, the kind drawn per segment), and in ``--disagree-episodes`` with
+   disagreeing commands.
 
 ``--fit-planar`` fits the planar stand-in (:class:`~torchrl_collab.envs.controllers.
 TrackingLag`): per axis, the time constant of a first-order lag whose step-mean response
@@ -56,8 +57,7 @@ from torchrl_collab.envs import Go2GaitController, TeamSpec, TransportEnv
 from torchrl_collab.envs.scenes import Region, TransportScene
 
 #: An arena with nothing in it: the team never arrives (destination far away).
-OPEN = TransportScene("open", (), Region((0.0, 0.0), (1.0, 1.0)), (1e3, 0.0),
-                      (-20, 20, -20, 20))
+OPEN = TransportScene("open", (), Region((0.0, 0.0), (1.0, 1.0)), (1e3, 0.0), (-20, 20, -20, 20))
 
 
 def _wrap(a: torch.Tensor) -> torch.Tensor:
@@ -101,15 +101,21 @@ class Commands:
 
     KINDS = ("single", "team_translate", "team_turn_in_place", "team_rotate", "team_disagree")
 
-    def __init__(self, kinds: tuple[str, ...], num_envs: int, n: int, bounds: torch.Tensor,
-                 gen: torch.Generator):
+    def __init__(
+        self,
+        kinds: tuple[str, ...],
+        num_envs: int,
+        n: int,
+        bounds: torch.Tensor,
+        gen: torch.Generator,
+    ):
         self.kinds, self.B, self.n, self.bounds, self.gen = kinds, num_envs, n, bounds, gen
         self.kind = torch.zeros(num_envs, dtype=torch.long)
         self.hold = torch.zeros(num_envs, dtype=torch.long)
-        self.body = torch.zeros(num_envs, n, 3)      # single / disagree
-        self.world = torch.zeros(num_envs, 1, 2)     # translate
-        self.turns = torch.zeros(num_envs, n)        # turn in place
-        self.omega = torch.zeros(num_envs, 1)        # rotate
+        self.body = torch.zeros(num_envs, n, 3)  # single / disagree
+        self.world = torch.zeros(num_envs, 1, 2)  # translate
+        self.turns = torch.zeros(num_envs, n)  # turn in place
+        self.omega = torch.zeros(num_envs, 1)  # rotate
         # the team turns about the rod centre: keep every robot within its speed bound
         self.max_omega = min(float(bounds[2]), float(bounds[1]) / 0.6)
 
@@ -131,8 +137,7 @@ class Commands:
         c, s = yaw.cos(), yaw.sin()
 
         def to_body(v):  # world planar velocity [B, n, 2] -> body frame
-            return torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]],
-                               -1)
+            return torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
 
         zeros = torch.zeros(self.B, self.n)
         r = pos - pos.mean(1, keepdim=True)
@@ -140,11 +145,11 @@ class Commands:
         options = {
             "single": self.body,
             "team_disagree": self.body,
-            "team_translate": torch.cat([to_body(self.world.expand(-1, self.n, 2)),
-                                         zeros[..., None]], -1),
+            "team_translate": torch.cat(
+                [to_body(self.world.expand(-1, self.n, 2)), zeros[..., None]], -1
+            ),
             "team_turn_in_place": torch.stack([zeros, zeros, self.turns], -1),
-            "team_rotate": torch.cat([to_body(spin), self.omega.expand(-1, self.n)[..., None]],
-                                     -1),
+            "team_rotate": torch.cat([to_body(spin), self.omega.expand(-1, self.n)[..., None]], -1),
         }
         stacked = torch.stack([options[name] for name in self.kinds], 1)  # [B, K, n, 3]
         return stacked[torch.arange(self.B), self.kind], changed
@@ -152,12 +157,18 @@ class Commands:
 
 def rms_run(kind: str, *, num_envs: int, steps: int, seed: int, threads: int) -> dict:
     team = TeamSpec(n_robots=1) if kind == "single" else TeamSpec()
-    env = TransportEnv(OPEN, num_envs=num_envs, robot="go2", seed=seed, num_threads=threads,
-                       team=team, max_steps=10_000)
+    env = TransportEnv(
+        OPEN,
+        num_envs=num_envs,
+        robot="go2",
+        seed=seed,
+        num_threads=threads,
+        team=team,
+        max_steps=10_000,
+    )
     tracker = Tracker(env)
     bounds = torch.as_tensor(team.robot.command_bounds, dtype=torch.float32)
-    source = Commands((kind,), num_envs, env.n_agents, bounds,
-                      torch.Generator().manual_seed(seed))
+    source = Commands((kind,), num_envs, env.n_agents, bounds, torch.Generator().manual_seed(seed))
     errors, steady, falls = [], [], 0
     for _ in range(steps):
         command, changed = source.next(*tracker.state())
@@ -169,21 +180,42 @@ def rms_run(kind: str, *, num_envs: int, steps: int, seed: int, threads: int) ->
     errors, steady = torch.cat(errors), torch.cat(steady)
     rms = errors.pow(2).mean(0).sqrt().tolist()
     rms_steady = steady.pow(2).mean(0).sqrt().tolist()
-    return {"kind": kind, "envs": num_envs, "steps": steps, "falls": falls,
-            "rms_vx": rms[0], "rms_vy": rms[1], "rms_yaw_rate": rms[2],
-            "steady_rms_vx": rms_steady[0], "steady_rms_vy": rms_steady[1],
-            "steady_rms_yaw_rate": rms_steady[2]}
+    return {
+        "kind": kind,
+        "envs": num_envs,
+        "steps": steps,
+        "falls": falls,
+        "rms_vx": rms[0],
+        "rms_vy": rms[1],
+        "rms_yaw_rate": rms[2],
+        "steady_rms_vx": rms_steady[0],
+        "steady_rms_vy": rms_steady[1],
+        "steady_rms_yaw_rate": rms_steady[2],
+    }
 
 
 def step_responses(*, threads: int) -> dict:
     out = {}
     # robots facing +x, side by side under the rod: a body-frame step is a world one
-    facing = TransportScene("open", (), Region((0.0, 0.0), (0.0, 0.0)), (1e3, 0.0),
-                            (-20, 20, -20, 20), heading_range=(math.pi / 2, math.pi / 2),
-                            robot_yaw_range=(0.0, 0.0))
+    facing = TransportScene(
+        "open",
+        (),
+        Region((0.0, 0.0), (0.0, 0.0)),
+        (1e3, 0.0),
+        (-20, 20, -20, 20),
+        heading_range=(math.pi / 2, math.pi / 2),
+        robot_yaw_range=(0.0, 0.0),
+    )
     for label, team in (("single", TeamSpec(n_robots=1)), ("team", TeamSpec())):
-        env = TransportEnv(facing, num_envs=3, robot="go2", seed=0, num_threads=threads,
-                           team=team, max_steps=10_000)
+        env = TransportEnv(
+            facing,
+            num_envs=3,
+            robot="go2",
+            seed=0,
+            num_threads=threads,
+            team=team,
+            max_steps=10_000,
+        )
         tracker = Tracker(env)
         n = env.n_agents
         command = torch.zeros(3, n, 3)
@@ -193,8 +225,10 @@ def step_responses(*, threads: int) -> dict:
                 command[0, :, 0], command[1, :, 1], command[2, :, 2] = 0.8, 0.4, 1.0
             achieved, _, _ = tracker.step(command)
             series.append((command[:, 0].clone(), achieved[:, 0].clone()))
-        out[label] = {"command": torch.stack([c for c, _ in series]).tolist(),
-                      "achieved": torch.stack([a for _, a in series]).tolist()}
+        out[label] = {
+            "command": torch.stack([c for c, _ in series]).tolist(),
+            "achieved": torch.stack([a for _, a in series]).tolist(),
+        }
     return out
 
 
@@ -202,8 +236,11 @@ def fall_episodes(kind: str, *, episodes: int, num_envs: int, seed: int, threads
     env = TransportEnv(OPEN, num_envs=num_envs, robot="go2", seed=seed, num_threads=threads)
     tracker = Tracker(env)
     bounds = torch.as_tensor(env.team.robot.command_bounds, dtype=torch.float32)
-    kinds = ("team_translate", "team_turn_in_place", "team_rotate") if kind == "consistent" \
+    kinds = (
+        ("team_translate", "team_turn_in_place", "team_rotate")
+        if kind == "consistent"
         else ("team_disagree",)
+    )
     source = Commands(kinds, num_envs, env.n_agents, bounds, torch.Generator().manual_seed(seed))
     finished = falls = 0
     start = time.perf_counter()
@@ -213,9 +250,13 @@ def fall_episodes(kind: str, *, episodes: int, num_envs: int, seed: int, threads
         _, fell, done = tracker.step(command)
         falls += int((fell.any(-1) & done).sum())
         finished += int(done.sum())
-    return {"commands": kind, "episodes": finished, "falls": falls,
-            "falls_per_1000": 1000.0 * falls / max(finished, 1),
-            "seconds": time.perf_counter() - start}
+    return {
+        "commands": kind,
+        "episodes": finished,
+        "falls": falls,
+        "falls_per_1000": 1000.0 * falls / max(finished, 1),
+        "seconds": time.perf_counter() - start,
+    }
 
 
 def calibrate(*, threads: int, levels: int = 5, steps: int = 20) -> dict:
@@ -224,13 +265,22 @@ def calibrate(*, threads: int, levels: int = 5, steps: int = 20) -> dict:
     grid = torch.linspace(-1, 1, levels)
     command = torch.zeros(3 * levels, 1, 3)
     for axis in range(3):
-        command[axis * levels:(axis + 1) * levels, 0, axis] = grid * bounds[axis]
-    raw = Go2GaitController(calibration_gain=(1.0, 1.0, 1.0),
-                            calibration_offset=(0.0, 0.0, 0.0), integral=0.0)
-    env = TransportEnv(OPEN, num_envs=3 * levels, robot="go2", seed=0, num_threads=threads,
-                       team=TeamSpec(n_robots=1), max_steps=10_000, controller=raw)
+        command[axis * levels : (axis + 1) * levels, 0, axis] = grid * bounds[axis]
+    raw = Go2GaitController(
+        calibration_gain=(1.0, 1.0, 1.0), calibration_offset=(0.0, 0.0, 0.0), integral=0.0
+    )
+    env = TransportEnv(
+        OPEN,
+        num_envs=3 * levels,
+        robot="go2",
+        seed=0,
+        num_threads=threads,
+        team=TeamSpec(n_robots=1),
+        max_steps=10_000,
+        controller=raw,
+    )
     tracker = Tracker(env)
-    achieved = torch.stack([tracker.step(command)[0] for _ in range(steps)])[steps // 4:]
+    achieved = torch.stack([tracker.step(command)[0] for _ in range(steps)])[steps // 4 :]
     mean = achieved.mean(0)[:, 0]  # [3 * levels, 3]
     fit = {}
     for axis, name in enumerate(("vx", "vy", "yaw_rate")):
@@ -238,8 +288,7 @@ def calibrate(*, threads: int, levels: int = 5, steps: int = 20) -> dict:
         x, y = command[rows, 0, axis], mean[rows, axis]
         design = torch.stack([x, torch.ones_like(x)], -1)
         gain, offset = torch.linalg.lstsq(design, y[:, None]).solution[:, 0].tolist()
-        fit[name] = {"gain": gain, "offset": offset, "command": x.tolist(),
-                     "achieved": y.tolist()}
+        fit[name] = {"gain": gain, "offset": offset, "command": x.tolist(), "achieved": y.tolist()}
     return fit
 
 
@@ -254,13 +303,16 @@ def fit_planar(responses: dict, *, step_at: int = 4, dt: float = 0.175) -> dict:
         target = float(command[-1, axis, axis])
         seen = achieved[step_at:, axis, axis] / target
         # the mean over step k of 1 - exp(-t / tau) after a step at t = 0
-        model = 1 - (taus[:, None] / dt) * (1 - torch.exp(-dt / taus[:, None])) \
-            * torch.exp(-k[None] * dt / taus[:, None])
+        model = 1 - (taus[:, None] / dt) * (1 - torch.exp(-dt / taus[:, None])) * torch.exp(
+            -k[None] * dt / taus[:, None]
+        )
         settled = seen[-10:]
         scaled = model * settled.mean()
         best = int((scaled - seen).pow(2).sum(-1).argmin())
-        fit[name] = {"time_constant": float(taus[best]),
-                     "noise_std": float((achieved[-10:, axis, axis]).std())}
+        fit[name] = {
+            "time_constant": float(taus[best]),
+            "noise_std": float((achieved[-10:, axis, axis]).std()),
+        }
     return fit
 
 
@@ -294,22 +346,34 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=50, help="envs of the RMS runs")
     parser.add_argument("--steps", type=int, default=200, help="control steps of the RMS runs")
     parser.add_argument("--episodes", type=int, default=1000, help="team episodes for falls")
+    parser.add_argument(
+        "--disagree-episodes",
+        type=int,
+        default=250,
+        help="team episodes with disagreeing commands (reported)",
+    )
     parser.add_argument("--fall-envs", type=int, default=300)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default="docs/results/legged_tracking.json")
     parser.add_argument("--plot", default="docs/results/legged_tracking.png")
-    parser.add_argument("--calibrate", action="store_true",
-                        help="fit the open-loop command map instead (prints it)")
-    parser.add_argument("--fit-planar", action="store_true",
-                        help="fit the planar stand-in's lag and noise instead (prints it)")
+    parser.add_argument(
+        "--calibrate", action="store_true", help="fit the open-loop command map instead (prints it)"
+    )
+    parser.add_argument(
+        "--fit-planar",
+        action="store_true",
+        help="fit the planar stand-in's lag and noise instead (prints it)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.fit_planar:
         fit = fit_planar(step_responses(threads=args.threads))
         for name, row in fit.items():
-            print(f"{name:>9}: time constant {row['time_constant']:.3f} s, "
-                  f"noise {row['noise_std']:.3f}")
+            print(
+                f"{name:>9}: time constant {row['time_constant']:.3f} s, "
+                f"noise {row['noise_std']:.3f}"
+            )
         taus = tuple(round(fit[k]["time_constant"], 2) for k in ("vx", "vy", "yaw_rate"))
         noise = tuple(round(fit[k]["noise_std"], 2) for k in ("vx", "vy", "yaw_rate"))
         print(f"TrackingLag(time_constants={taus}, noise_std={noise})")
@@ -326,22 +390,33 @@ def main() -> None:
     results = {"rms": [], "falls": []}
     responses = step_responses(threads=args.threads)
     results["step_responses"] = responses
-    for kind in ("single", "team_translate", "team_turn_in_place", "team_rotate",
-                 "team_disagree"):
-        row = rms_run(kind, num_envs=args.envs, steps=args.steps, seed=args.seed,
-                      threads=args.threads)
+    for kind in ("single", "team_translate", "team_turn_in_place", "team_rotate", "team_disagree"):
+        row = rms_run(
+            kind, num_envs=args.envs, steps=args.steps, seed=args.seed, threads=args.threads
+        )
         results["rms"].append(row)
-        print(f"{kind:>20}: RMS vx {row['rms_vx']:.3f} vy {row['rms_vy']:.3f} m/s, "
-              f"yaw rate {row['rms_yaw_rate']:.3f} rad/s (steady {row['steady_rms_vx']:.3f} "
-              f"{row['steady_rms_vy']:.3f} {row['steady_rms_yaw_rate']:.3f}); "
-              f"falls {row['falls']}", flush=True)
-    if args.episodes:
-        for kind in ("consistent", "disagree"):
-            row = fall_episodes(kind, episodes=args.episodes, num_envs=args.fall_envs,
-                                seed=args.seed, threads=args.threads)
+        print(
+            f"{kind:>20}: RMS vx {row['rms_vx']:.3f} vy {row['rms_vy']:.3f} m/s, "
+            f"yaw rate {row['rms_yaw_rate']:.3f} rad/s (steady {row['steady_rms_vx']:.3f} "
+            f"{row['steady_rms_vy']:.3f} {row['steady_rms_yaw_rate']:.3f}); "
+            f"falls {row['falls']}",
+            flush=True,
+        )
+    for kind, episodes in (("consistent", args.episodes), ("disagree", args.disagree_episodes)):
+        if episodes:
+            row = fall_episodes(
+                kind,
+                episodes=episodes,
+                num_envs=args.fall_envs,
+                seed=args.seed,
+                threads=args.threads,
+            )
             results["falls"].append(row)
-            print(f"falls, {kind} commands: {row['falls']} in {row['episodes']} episodes "
-                  f"({row['falls_per_1000']:.1f} per 1000; {row['seconds']:.0f} s)", flush=True)
+            print(
+                f"falls, {kind} commands: {row['falls']} in {row['episodes']} episodes "
+                f"({row['falls_per_1000']:.1f} per 1000; {row['seconds']:.0f} s)",
+                flush=True,
+            )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")

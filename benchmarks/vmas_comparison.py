@@ -62,8 +62,10 @@ def main(argv=None) -> dict:
 
     vmas = VmasEnv("joint_passage", num_envs=args.num_envs, continuous_actions=True, seed=0)
     gate = make_env("gate", num_envs=args.num_envs, seed=0, num_threads=args.threads)
-    loops = {"vmas joint_passage": stepper(vmas, args.vmas_steps, torch_threads=args.threads),
-             "make_env('gate')": stepper(gate, args.gate_steps, torch_threads=1)}
+    loops = {
+        "vmas joint_passage": stepper(vmas, args.vmas_steps, torch_threads=args.threads),
+        "make_env('gate')": stepper(gate, args.gate_steps, torch_threads=1),
+    }
     for run in loops.values():
         run()  # warm up
     rates = {name: [] for name in loops}
@@ -73,14 +75,21 @@ def main(argv=None) -> dict:
     medians = {name: statistics.median(r) for name, r in rates.items()}
     vmas_rate, gate_rate = medians.values()
 
-    print(f"num_envs={args.num_envs} threads={args.threads} rounds={args.rounds} "
-          f"(median env-steps/s, random actions)")
+    print(
+        f"num_envs={args.num_envs} threads={args.threads} rounds={args.rounds} "
+        f"(median env-steps/s, random actions)"
+    )
     for name, rate in medians.items():
         spread = f"{min(rates[name]):.0f}-{max(rates[name]):.0f}"
         print(f"  {name:<20} {rate:>9.0f} env-steps/s   (rounds {spread})")
     print(f"  ratio gate / vmas    {gate_rate / vmas_rate:>9.1f}x")
-    return {"num_envs": args.num_envs, "threads": args.threads, "vmas_steps_per_s": vmas_rate,
-            "gate_steps_per_s": gate_rate, "ratio": gate_rate / vmas_rate}
+    return {
+        "num_envs": args.num_envs,
+        "threads": args.threads,
+        "vmas_steps_per_s": vmas_rate,
+        "gate_steps_per_s": gate_rate,
+        "ratio": gate_rate / vmas_rate,
+    }
 
 
 if __name__ == "__main__":

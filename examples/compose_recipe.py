@@ -46,13 +46,21 @@ from torchrl_collab.objectives import SequentialHAPPOUpdate
 from torchrl_collab.training import flatten_diagnostics
 
 # Short episodes in the smoke run, so that some end within its two batches.
-SMOKE = dict(total_frames=256, num_envs=8, rollout_steps=16, max_steps=12, eval_trials=2,
-             epochs=1, hidden=[32, 32])
+SMOKE = dict(
+    total_frames=256,
+    num_envs=8,
+    rollout_steps=16,
+    max_steps=12,
+    eval_trials=2,
+    epochs=1,
+    hidden=[32, 32],
+)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--total-frames", type=int, default=3_000_000)
     parser.add_argument("--num-envs", type=int, default=300, help="300 in the paper")
     parser.add_argument("--rollout-steps", type=int, default=100, help="steps per env per batch")
@@ -80,20 +88,38 @@ def main(argv=None):
     run_dir.mkdir(parents=True, exist_ok=True)
 
     # The env: batched MuJoCo + r_f, r_d, c_m, c_c + ("episode", ...) metrics.
-    env = make_env("gate", num_envs=args.num_envs, seed=args.seed, max_steps=args.max_steps,
-                   num_threads=1 if args.smoke else None)
+    env = make_env(
+        "gate",
+        num_envs=args.num_envs,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        num_threads=1 if args.smoke else None,
+    )
     # The networks: decentralised actors, centralised critics reading "state".
     policy = make_agent_actors(env, num_cells=args.hidden)
     reward_critic = make_critic(env, num_cells=args.hidden)
     cost_critic = make_critic(env, value_key="cost_value", num_cells=args.hidden)
     # The update: GAE for reward and cost, then each agent in a random order.
     update = SequentialHAPPOUpdate(
-        policy, reward_critic, cost_critic, lagrangian=True, num_epochs=args.epochs,
-        num_minibatches=2, multiplier_lr=0.05, multiplier_max=100.0, seed=args.seed)
+        policy,
+        reward_critic,
+        cost_critic,
+        lagrangian=True,
+        num_epochs=args.epochs,
+        num_minibatches=2,
+        multiplier_lr=0.05,
+        multiplier_max=100.0,
+        seed=args.seed,
+    )
     # The allocator: how the team's budget d = u - J_C is split between the robots.
     allocator = FixedAllocator(args.shares)
-    collector = Collector(env, policy, frames_per_batch=args.num_envs * args.rollout_steps,
-                          total_frames=args.total_frames, auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=args.num_envs * args.rollout_steps,
+        total_frames=args.total_frames,
+        auto_register_policy_transforms=False,
+    )
     logger = CSVLogger(exp_name="compose_recipe", log_dir=str(run_dir / "logs"))
 
     J_R = J_C = None  # mean episode reward and cost of the last finished episodes
@@ -125,12 +151,16 @@ def main(argv=None):
             logger.log_scalar(name, float(value), step=frames)
         history.append(row)
         lambdas = [row[f"agents/lagrange_multiplier/{i}"] for i in range(len(shares))]
-        print(f"frames {frames:>9}  J_R {row.get('J_R', float('nan')):7.2f}  "
-              f"J_C {row.get('J_C', float('nan')):7.2f}  d {d:7.2f}  "
-              f"lambda {' '.join(f'{v:.3f}' for v in lambdas)}")
+        print(
+            f"frames {frames:>9}  J_R {row.get('J_R', float('nan')):7.2f}  "
+            f"J_C {row.get('J_C', float('nan')):7.2f}  d {d:7.2f}  "
+            f"lambda {' '.join(f'{v:.3f}' for v in lambdas)}"
+        )
     collector.shutdown()
-    torch.save({"policy": policy.state_dict(), "update": update.state_dict(),
-                "args": vars(args)}, run_dir / "checkpoint.pt")
+    torch.save(
+        {"policy": policy.state_dict(), "update": update.state_dict(), "args": vars(args)},
+        run_dir / "checkpoint.pt",
+    )
 
     # Table II on initial positions training never saw (deterministic actions).
     result = evaluate(policy, scene="gate", trials=args.eval_trials, seed=10_000 + args.seed)

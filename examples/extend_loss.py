@@ -71,11 +71,18 @@ class SpacingCost(Transform):
     its episode sum to the ``"episode"`` entries that one writes.
     """
 
-    def __init__(self, nominal: torch.Tensor, *, tolerance: float = 0.005, weight: float = 1.0,
-                 position_key=("agents", "position")):
+    def __init__(
+        self,
+        nominal: torch.Tensor,
+        *,
+        tolerance: float = 0.005,
+        weight: float = 1.0,
+        position_key=("agents", "position"),
+    ):
         if not tolerance > 0 or not weight >= 0:
-            raise ValueError(f"SpacingCost: tolerance must be > 0 and weight >= 0, got "
-                             f"{tolerance} and {weight}")
+            raise ValueError(
+                f"SpacingCost: tolerance must be > 0 and weight >= 0, got {tolerance} and {weight}"
+            )
         super().__init__(in_keys=[position_key], out_keys=[COST_KEY, TERM_KEY, EPISODE_KEY])
         first, second = torch.triu_indices(len(nominal), len(nominal), 1)  # the pairs i < j
         self.register_buffer("first", first)
@@ -112,21 +119,33 @@ class SpacingCost(Transform):
         return spec
 
 
-SMOKE = dict(total_frames=256, num_envs=8, rollout_steps=16, max_steps=12, eval_trials=2,
-             epochs=1, hidden=[32, 32])
+SMOKE = dict(
+    total_frames=256,
+    num_envs=8,
+    rollout_steps=16,
+    max_steps=12,
+    eval_trials=2,
+    epochs=1,
+    hidden=[32, 32],
+)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--total-frames", type=int, default=2_000_000)
     parser.add_argument("--num-envs", type=int, default=300)
     parser.add_argument("--rollout-steps", type=int, default=100)
     parser.add_argument("--max-steps", type=int, default=200, help="episode length")
     parser.add_argument("--eval-trials", type=int, default=30)
     parser.add_argument("--cost-limit", type=float, default=5.0, help="u of the paper's cost")
-    parser.add_argument("--spacing-limit", type=float, default=10.0,
-                        help="u of the spacing cost: stretched steps allowed per episode")
+    parser.add_argument(
+        "--spacing-limit",
+        type=float,
+        default=10.0,
+        help="u of the spacing cost: stretched steps allowed per episode",
+    )
     parser.add_argument("--tolerance", type=float, default=0.005, help="allowed stretch, m")
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--hidden", type=int, nargs="+", default=[128, 128])
@@ -148,8 +167,13 @@ def main(argv=None):
     run_dir.mkdir(parents=True, exist_ok=True)
 
     # The paper's gate env, plus the new cost (after EpisodeMetrics: it adds to "episode").
-    env = make_env("gate", num_envs=args.num_envs, seed=args.seed, max_steps=args.max_steps,
-                   num_threads=1 if args.smoke else None)
+    env = make_env(
+        "gate",
+        num_envs=args.num_envs,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        num_threads=1 if args.smoke else None,
+    )
     anchors = torch.as_tensor(env.base_env.team.anchors())
     env.append_transform(SpacingCost(torch.cdist(anchors, anchors), tolerance=args.tolerance))
     n_agents = env.base_env.n_agents
@@ -161,17 +185,30 @@ def main(argv=None):
         make_critic(env, value_key="cost_value", num_cells=args.hidden),
         # the extension: one more constraint, with its own critic (its own value key)
         extra_cost_critics={
-            "spacing": make_critic(env, value_key="cost_value_spacing", num_cells=args.hidden)},
-        lagrangian=True, num_epochs=args.epochs, num_minibatches=2, multiplier_lr=0.05,
-        multiplier_max=100.0, seed=args.seed)
+            "spacing": make_critic(env, value_key="cost_value_spacing", num_cells=args.hidden)
+        },
+        lagrangian=True,
+        num_epochs=args.epochs,
+        num_minibatches=2,
+        multiplier_lr=0.05,
+        multiplier_max=100.0,
+        seed=args.seed,
+    )
     print("constraints:", update.cost_names)  # ('cost', 'spacing')
-    allocators = {"cost": EIAllocator(n_agents, min_share=0.1, seed=args.seed),
-                  "spacing": UniformAllocator(n_agents)}
+    allocators = {
+        "cost": EIAllocator(n_agents, min_share=0.1, seed=args.seed),
+        "spacing": UniformAllocator(n_agents),
+    }
     limits = {"cost": args.cost_limit, "spacing": args.spacing_limit}
     episode_keys = {"cost": "cost", "spacing": "cost_spacing"}
 
-    collector = Collector(env, policy, frames_per_batch=args.num_envs * args.rollout_steps,
-                          total_frames=args.total_frames, auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=args.num_envs * args.rollout_steps,
+        total_frames=args.total_frames,
+        auto_register_policy_transforms=False,
+    )
     J = {"reward": None, "cost": None, "spacing": None}
     shares, history, frames = {}, [], 0
     for batch in collector:
@@ -179,8 +216,10 @@ def main(argv=None):
         done = batch["next", "done"].squeeze(-1)
         if done.any():
             episodes = batch["next", "episode"][done]
-            J = {"reward": episodes["reward"].mean().item(),
-                 **{k: episodes[key].mean().item() for k, key in episode_keys.items()}}
+            J = {
+                "reward": episodes["reward"].mean().item(),
+                **{k: episodes[key].mean().item() for k, key in episode_keys.items()},
+            }
         # One budget column per constraint, each split by its own allocator.
         columns, row = {}, {"frames": frames}
         for name, allocator in allocators.items():
@@ -193,10 +232,19 @@ def main(argv=None):
         row.update({f"J/{k}": v for k, v in J.items() if v is not None})
         row.update(flatten_diagnostics(diagnostics))
         history.append(row)
-        lambdas = {name: diagnostics["agents", key].tolist() for name, key in
-                   (("cost", "lagrange_multiplier"), ("spacing", "lagrange_multiplier_spacing"))}
-        print(f"frames {frames:>9}", {k: None if v is None else round(v, 2) for k, v in J.items()},
-              "lambda", {k: [round(x, 3) for x in v] for k, v in lambdas.items()})
+        lambdas = {
+            name: diagnostics["agents", key].tolist()
+            for name, key in (
+                ("cost", "lagrange_multiplier"),
+                ("spacing", "lagrange_multiplier_spacing"),
+            )
+        }
+        print(
+            f"frames {frames:>9}",
+            {k: None if v is None else round(v, 2) for k, v in J.items()},
+            "lambda",
+            {k: [round(x, 3) for x in v] for k, v in lambdas.items()},
+        )
     collector.shutdown()
     (run_dir / "history.json").write_text(json.dumps(history, indent=1) + "\n")
 

@@ -99,27 +99,43 @@ class CollisionPenaltyAsCost(Transform):
 def make_vmas_env(*, num_envs: int, max_steps: int, seed: int) -> TransformedEnv:
     """``joint_passage`` with a collision cost and a ``"state"`` for the critics."""
     # collision_reward: the per-contact penalty VMAS computes (0 by default: none)
-    base = VmasEnv("joint_passage", num_envs=num_envs, continuous_actions=True, seed=seed,
-                   collision_reward=-1.0)
+    base = VmasEnv(
+        "joint_passage",
+        num_envs=num_envs,
+        continuous_actions=True,
+        seed=seed,
+        collision_reward=-1.0,
+    )
     group = next(iter(base.group_map))  # VMAS names its group "agents"
     bound = base.full_action_spec[group, "action"].space.high.max().item()
-    return TransformedEnv(base, Compose(
-        # VMAS rejects out-of-range actions; the Gaussian actors' samples are unbounded
-        ClipTransform(in_keys_inv=[(group, "action")], low=-bound, high=bound),
-        StepCounter(max_steps=max_steps),
-        CollisionPenaltyAsCost(group),
-        RewardSum(in_keys=[(group, "reward")], out_keys=[(group, "episode_reward")]),
-        FlattenObservation(-2, -1, in_keys=[(group, "observation")], out_keys=["state"]),
-    ))
+    return TransformedEnv(
+        base,
+        Compose(
+            # VMAS rejects out-of-range actions; the Gaussian actors' samples are unbounded
+            ClipTransform(in_keys_inv=[(group, "action")], low=-bound, high=bound),
+            StepCounter(max_steps=max_steps),
+            CollisionPenaltyAsCost(group),
+            RewardSum(in_keys=[(group, "reward")], out_keys=[(group, "episode_reward")]),
+            FlattenObservation(-2, -1, in_keys=[(group, "observation")], out_keys=["state"]),
+        ),
+    )
 
 
-SMOKE = dict(total_frames=128, num_envs=8, rollout_steps=8, max_steps=6, eval_envs=4,
-             epochs=1, hidden=[32, 32])
+SMOKE = dict(
+    total_frames=128,
+    num_envs=8,
+    rollout_steps=8,
+    max_steps=6,
+    eval_envs=4,
+    epochs=1,
+    hidden=[32, 32],
+)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--total-frames", type=int, default=1_000_000)
     parser.add_argument("--num-envs", type=int, default=300)
     parser.add_argument("--rollout-steps", type=int, default=100)
@@ -165,50 +181,84 @@ def main(argv=None):
     # The run's budget and the update's hyperparameters; TrainConfig's transport-only
     # fields (scene, num_threads, cost_penalty) do not apply to VMAS and stay unused.
     config = TrainConfig(
-        method="uca", total_frames=args.total_frames, num_envs=args.num_envs,
-        rollout_steps=args.rollout_steps, seed=args.seed, run_dir=args.run_dir,
-        eval_trials=args.eval_envs, progress=not args.smoke, cost_limit=args.cost_limit,
-        epochs=args.epochs, minibatches=2, hidden=tuple(args.hidden), lagrangian_lr=0.05,
-        lagrangian_max=100.0, lagrangian_max_step=0.0)
+        method="uca",
+        total_frames=args.total_frames,
+        num_envs=args.num_envs,
+        rollout_steps=args.rollout_steps,
+        seed=args.seed,
+        run_dir=args.run_dir,
+        eval_trials=args.eval_envs,
+        progress=not args.smoke,
+        cost_limit=args.cost_limit,
+        epochs=args.epochs,
+        minibatches=2,
+        hidden=tuple(args.hidden),
+        lagrangian_lr=0.05,
+        lagrangian_max=100.0,
+        lagrangian_max_step=0.0,
+    )
 
     env = make_vmas_env(num_envs=config.num_envs, max_steps=args.max_steps, seed=config.seed)
     group = next(iter(env.base_env.group_map))
     # The library's modules, on VMAS's group: one actor per agent, critics on "state".
-    policy = make_agent_actors(env, group=group, num_cells=config.hidden,
-                               init_scale=math.exp(config.init_log_std))
+    policy = make_agent_actors(
+        env, group=group, num_cells=config.hidden, init_scale=math.exp(config.init_log_std)
+    )
     update = SequentialHAPPOUpdate(
-        policy, make_critic(env, num_cells=config.hidden),
-        make_critic(env, value_key="cost_value", num_cells=config.hidden), lagrangian=True,
-        lr=config.actor_lr, critic_lr=config.critic_lr, num_epochs=config.epochs,
-        num_minibatches=config.minibatches, clip_epsilon=config.clip_epsilon,
-        entropy_coeff=config.entropy_coeff, gamma=config.gamma, lmbda=config.gae_lambda,
-        max_grad_norm=config.max_grad_norm, multiplier_init=config.lagrangian_init,
-        multiplier_lr=config.lagrangian_lr, multiplier_max=config.lagrangian_max,
+        policy,
+        make_critic(env, num_cells=config.hidden),
+        make_critic(env, value_key="cost_value", num_cells=config.hidden),
+        lagrangian=True,
+        lr=config.actor_lr,
+        critic_lr=config.critic_lr,
+        num_epochs=config.epochs,
+        num_minibatches=config.minibatches,
+        clip_epsilon=config.clip_epsilon,
+        entropy_coeff=config.entropy_coeff,
+        gamma=config.gamma,
+        lmbda=config.gae_lambda,
+        max_grad_norm=config.max_grad_norm,
+        multiplier_init=config.lagrangian_init,
+        multiplier_lr=config.lagrangian_lr,
+        multiplier_max=config.lagrangian_max,
         multiplier_max_step=config.lagrangian_max_step or None,
-        budget_horizon=config.budget_horizon, seed=config.seed)
+        budget_horizon=config.budget_horizon,
+        seed=config.seed,
+    )
     # The estimator reads the env's keys; with another group name only these change.
     update.estimator.set_keys(
-        reward=(group, "reward"), cost=(group, "cost"), advantage=(group, "advantage"),
-        value_target=(group, "value_target"), cost_advantage=(group, "cost_advantage"),
-        cost_value_target=(group, "cost_value_target"))
+        reward=(group, "reward"),
+        cost=(group, "cost"),
+        advantage=(group, "advantage"),
+        value_target=(group, "value_target"),
+        cost_advantage=(group, "cost_advantage"),
+        cost_value_target=(group, "cost_value_target"),
+    )
     allocator = build_allocator(config, policy.n_agents)  # "uca": UniformAllocator
 
     # The library's Trainer runs the loop (as for the transport recipes); the adapter tells
     # it where VMAS keeps the episode sums (team values broadcast per agent) and how to
     # evaluate.
     adapter = EpisodeSumsAdapter(
-        (group, "episode_reward"), (group, "episode_cost"),
+        (group, "episode_reward"),
+        (group, "episode_cost"),
         evaluate=lambda policy, config: evaluate_vmas(
-            policy, group=group, episodes=config.eval_trials, max_steps=args.max_steps,
-            seed=config.evaluation_seed))
+            policy,
+            group=group,
+            episodes=config.eval_trials,
+            max_steps=args.max_steps,
+            seed=config.evaluation_seed,
+        ),
+    )
     trainer = Trainer(config, env, policy, update, allocator=allocator, env_adapter=adapter)
     result = trainer.train()
     history = trainer.history
     for row in history:
-        lambdas = [round(row[f"agents/lagrange_multiplier/{i}"], 3)
-                   for i in range(policy.n_agents)]
-        print(f"frames {row['frames']:>8}  J_R {row['J_R']:7.2f}  J_C {row['J_C']:6.2f}  "
-              f"lambda {lambdas}")
+        lambdas = [round(row[f"agents/lagrange_multiplier/{i}"], 3) for i in range(policy.n_agents)]
+        print(
+            f"frames {row['frames']:>8}  J_R {row['J_R']:7.2f}  J_C {row['J_C']:6.2f}  "
+            f"lambda {lambdas}"
+        )
     (Path(config.run_dir) / "history.json").write_text(json.dumps(history, indent=1) + "\n")
     print(result)
     return result, history

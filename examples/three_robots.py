@@ -38,8 +38,17 @@ from torchrl_collab.training import (
 
 DEFAULTS = dict(total_frames=4_000_000, run_dir="runs/three_robots")
 # Four tiny iterations with 12-step episodes: enough observations for the GP to be used.
-SMOKE = dict(total_frames=512, num_envs=8, rollout_steps=16, eval_trials=2, epochs=1,
-             minibatches=1, hidden=(32, 32), num_threads=1, progress=False)
+SMOKE = dict(
+    total_frames=512,
+    num_envs=8,
+    rollout_steps=16,
+    eval_trials=2,
+    epochs=1,
+    minibatches=1,
+    hidden=(32, 32),
+    num_threads=1,
+    progress=False,
+)
 SMOKE_MAX_STEPS = 12
 
 
@@ -56,9 +65,14 @@ def main(argv=None):
     config = parse_config(rest, description=__doc__, defaults=defaults)
 
     team = TeamSpec(n_robots=3, link_length=options.link_length)
-    env = make_env(config.scene, num_envs=config.num_envs, seed=config.seed, team=team,
-                   num_threads=config.num_threads or None,
-                   **({"max_steps": SMOKE_MAX_STEPS} if options.smoke else {}))
+    env = make_env(
+        config.scene,
+        num_envs=config.num_envs,
+        seed=config.seed,
+        team=team,
+        num_threads=config.num_threads or None,
+        **({"max_steps": SMOKE_MAX_STEPS} if options.smoke else {}),
+    )
     policy, update = build_policy_and_update(config, env)  # 3 actors, 3 multipliers
     allocator = build_allocator(config, n_agents=3)  # EIAllocator over the 3-simplex
     trainer = Trainer(config, env, policy, update, allocator=allocator)
@@ -66,8 +80,10 @@ def main(argv=None):
 
     for row in trainer.history[-3:]:  # the last budgets: three shares of d, summing to d
         budgets = [row[f"budget/{i}"] for i in range(3)]
-        print(f"frames {row['frames']:>9}  d {row['d']:7.2f}  budgets "
-              f"{' '.join(f'{c:6.2f}' for c in budgets)}  (sum {sum(budgets):.2f})")
+        print(
+            f"frames {row['frames']:>9}  d {row['d']:7.2f}  budgets "
+            f"{' '.join(f'{c:6.2f}' for c in budgets)}  (sum {sum(budgets):.2f})"
+        )
     print(result.markdown("HAPPO-L + EI, three robots"))
     return result, trainer
 

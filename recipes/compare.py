@@ -23,12 +23,21 @@ from pathlib import Path
 
 from torchrl_collab.training import CHECKPOINT, METHODS, TrainConfig, parse_config, train_method
 
-LABELS = {"mappo": "MAPPO", "happo": "HAPPO", "uca": "UCA", "macpo": "MACPO",
-          "safe_happo": "Ours (safe HAPPO + EI allocation)"}
+LABELS = {
+    "mappo": "MAPPO",
+    "happo": "HAPPO",
+    "uca": "UCA",
+    "macpo": "MACPO",
+    "safe_happo": "Ours (safe HAPPO + EI allocation)",
+}
 #: The paper's Table II (gate, 30 trials): collision %, arrival %, straightness, time s.
-PAPER = {"mappo": (90.0, 10.0, None, None), "happo": (83.3, 16.7, None, None),
-         "uca": (6.7, 53.3, 0.68, 26.8), "macpo": (0.0, 6.7, 0.74, 32.0),
-         "safe_happo": (0.0, 100.0, 0.95, 18.3)}
+PAPER = {
+    "mappo": (90.0, 10.0, None, None),
+    "happo": (83.3, 16.7, None, None),
+    "uca": (6.7, 53.3, 0.68, 26.8),
+    "macpo": (0.0, 6.7, 0.74, 32.0),
+    "safe_happo": (0.0, 100.0, 0.95, 18.3),
+}
 METRICS = ("collision_rate", "arrival_rate", "straightness", "time_s")
 
 
@@ -54,19 +63,27 @@ def _fmt(value, digits=1):
 
 
 def table(results: dict[str, list[dict]]) -> tuple[str, dict]:
-    lines = ["| Method | Collision % | Arrival % | Straightness | Time s | paper: coll. / arr. / "
-             "straight. / time |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| Method | Collision % | Arrival % | Straightness | Time s | paper: coll. / arr. / "
+        "straight. / time |",
+        "|---|---|---|---|---|---|",
+    ]
     rows = {}
     for method, runs in results.items():
         row = {k: _mean([r.get(k) for r in runs]) for k in METRICS}
-        row.update(seeds=len(runs), trials=runs[0]["trials"],
-                   train_time_s=_mean([r.get("train_time_s") for r in runs]),
-                   frames=runs[0].get("frames"))
+        row.update(
+            seeds=len(runs),
+            trials=runs[0]["trials"],
+            train_time_s=_mean([r.get("train_time_s") for r in runs]),
+            frames=runs[0].get("frames"),
+        )
         rows[method] = row
         paper = " / ".join(_fmt(v, 2 if i == 2 else 1) for i, v in enumerate(PAPER[method]))
-        lines.append(f"| {LABELS[method]} | {_fmt(row['collision_rate'])} | "
-                     f"{_fmt(row['arrival_rate'])} | {_fmt(row['straightness'], 2)} | "
-                     f"{_fmt(row['time_s'])} | {paper} |")
+        lines.append(
+            f"| {LABELS[method]} | {_fmt(row['collision_rate'])} | "
+            f"{_fmt(row['arrival_rate'])} | {_fmt(row['straightness'], 2)} | "
+            f"{_fmt(row['time_s'])} | {paper} |"
+        )
     return "\n".join(lines) + "\n", rows
 
 
@@ -85,8 +102,12 @@ def curves(out_dir: Path, results: dict[str, list[dict]]) -> dict:
             continue
         out[LABELS[method]] = {
             key: [sum(h[i][src] for h in per_seed) / len(per_seed) for i in range(length)]
-            for key, src in (("frames", "frames"), ("reward", "episode/reward"),
-                             ("cost", "episode/cost"))}
+            for key, src in (
+                ("frames", "frames"),
+                ("reward", "episode/reward"),
+                ("cost", "episode/cost"),
+            )
+        }
     return out
 
 
@@ -108,8 +129,9 @@ def main(argv=None):
     for method in ours.methods:
         for seed in ours.seeds:
             run_dir = out_dir / f"{method}_s{seed}"
-            config = dataclasses.replace(base, method=method, seed=seed, run_dir=str(run_dir),
-                                         resume="")
+            config = dataclasses.replace(
+                base, method=method, seed=seed, run_dir=str(run_dir), resume=""
+            )
             summary = run_one(config)
             summary["run_dir"] = str(run_dir)
             results.setdefault(method, []).append(summary)
@@ -123,8 +145,11 @@ def main(argv=None):
     if mean_curves:
         from torchrl_collab.plotting import plot_training_curves
 
-        plot_training_curves(mean_curves, out_dir / "fig2_training_curves.png",
-                             title=f"{base.scene}: mean over seeds {ours.seeds}")
+        plot_training_curves(
+            mean_curves,
+            out_dir / "fig2_training_curves.png",
+            title=f"{base.scene}: mean over seeds {ours.seeds}",
+        )
     return rows
 
 

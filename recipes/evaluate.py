@@ -34,8 +34,15 @@ def load_policy(checkpoint: str | Path):
     saved = torch.load(checkpoint, weights_only=False)
     known = {f for f in TrainConfig.__dataclass_fields__}
     values = {k: v for k, v in saved["config"].items() if k in known}
-    config = TrainConfig(**{**values, "hidden": tuple(values["hidden"]), "resume": "",
-                            "run_dir": "", "init_from": ""})
+    config = TrainConfig(
+        **{
+            **values,
+            "hidden": tuple(values["hidden"]),
+            "resume": "",
+            "run_dir": "",
+            "init_from": "",
+        }
+    )
     env = build_env(config, num_envs=1)
     policy, update = build_policy_and_update(config, env)
     update.load_state_dict(saved["state"]["update"])
@@ -43,20 +50,35 @@ def load_policy(checkpoint: str | Path):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--checkpoint", required=True, help="a recipe's checkpoint.pt")
-    parser.add_argument("--scene", default=None, choices=sorted(SCENES),
-                        help="scene to evaluate on (default: the training scene)")
-    parser.add_argument("--robot", default=None, choices=list(ROBOT_NAMES),
-                        help="team to evaluate on (default: the training team); a planar-"
-                             "trained policy evaluated with --robot go2 is sim-to-sim transfer")
+    parser.add_argument(
+        "--scene",
+        default=None,
+        choices=sorted(SCENES),
+        help="scene to evaluate on (default: the training scene)",
+    )
+    parser.add_argument(
+        "--robot",
+        default=None,
+        choices=list(ROBOT_NAMES),
+        help="team to evaluate on (default: the training team); a planar-"
+        "trained policy evaluated with --robot go2 is sim-to-sim transfer",
+    )
     parser.add_argument("--trials", type=int, default=30)
-    parser.add_argument("--seed", type=int, default=None,
-                        help="seed of the initial positions (default: 10_000 + training seed)")
-    parser.add_argument("--json", default=None,
-                        help="where to write the row (default: eval_<scene>_<trials>.json "
-                             "beside the checkpoint)")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the initial positions (default: 10_000 + training seed)",
+    )
+    parser.add_argument(
+        "--json",
+        default=None,
+        help="where to write the row (default: eval_<scene>_<trials>.json beside the checkpoint)",
+    )
     parser.add_argument("--plot", default=None, help="also draw the first trials' paths here")
     args = parser.parse_args(argv)
     if args.trials < 1:
@@ -70,8 +92,11 @@ def main(argv=None):
     robot = args.robot or config.robot
     result = evaluate(policy, scene=scene, trials=args.trials, seed=seed, robot=robot)
     suffix = "" if robot == "planar" else f"_{robot}"
-    out = Path(args.json) if args.json else \
-        Path(args.checkpoint).parent / f"eval_{scene}{suffix}_{args.trials}.json"
+    out = (
+        Path(args.json)
+        if args.json
+        else Path(args.checkpoint).parent / f"eval_{scene}{suffix}_{args.trials}.json"
+    )
     result.save(out)
     print(result.header())
     print(result.markdown(config.method))

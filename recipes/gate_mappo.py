@@ -1,6 +1,6 @@
 """Baseline MAPPO: TorchRL's MAPPOLoss, one actor shared by both robots, cost as a penalty.
 
-    python recipes/gate_mappo.py [--cost-penalty 0.2] ...
+python recipes/gate_mappo.py [--cost-penalty 0.2] ...
 """
 
 from torchrl_collab.training import TrainConfig, parse_config, train_method

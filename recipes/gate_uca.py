@@ -1,6 +1,6 @@
 """Baseline UCA: the proposed method with a uniform budget split (c_a = c_b = d / 2).
 
-    python recipes/gate_uca.py [--total-frames N] [--seed S] ...
+python recipes/gate_uca.py [--total-frames N] [--seed S] ...
 """
 
 from torchrl_collab.training import TrainConfig, parse_config, train_method

@@ -41,7 +41,8 @@ def test_default_init_log_std_reproduces_the_previous_initialisation(gate_env, m
 @pytest.mark.parametrize("method", ["safe_happo", "mappo"])
 def test_init_log_std_sets_the_actors_initial_std(gate_env, method):
     policy, _ = build_policy_and_update(
-        TrainConfig(method=method, hidden=(16,), init_log_std=-1.0), gate_env)
+        TrainConfig(method=method, hidden=(16,), init_log_std=-1.0), gate_env
+    )
     scales = [p for name, p in policy.named_parameters() if "state_independent_scale" in name]
     assert len(scales) == (1 if method == "mappo" else 2)
     for scale in scales:  # the parameter is the log-std (scale_mapping="exp")
@@ -68,13 +69,41 @@ def test_device_other_than_cpu_is_a_clear_error(capsys):
 #: A valid value other than the default for every field (method, run_dir, resume and device
 #: are checked on their own below).
 NON_DEFAULT = dict(
-    scene="corridor", total_frames=12, num_envs=3, rollout_steps=2, seed=7, num_threads=1,
-    logger="none", eval_trials=3, eval_seed=123, progress=False, cost_limit=2.5,
-    allocator_window=4, acquisition="ei", min_share=0.2, reward_weight=0.7, cost_weight=1.3,
-    lagrangian_lr=0.4, lagrangian_init=0.3, lagrangian_max=7.0, lagrangian_max_step=0.02,
-    budget_horizon="discounted", cost_penalty=2.0, actor_lr=1e-3, critic_lr=2e-3, epochs=2,
-    minibatches=1, clip_epsilon=0.3, entropy_coeff=0.02, gamma=0.95, gae_lambda=0.9,
-    max_grad_norm=5.0, hidden=(16, 8), init_log_std=-1.0, target_kl=0.02, tracking="legged",
+    scene="corridor",
+    total_frames=12,
+    num_envs=3,
+    rollout_steps=2,
+    seed=7,
+    num_threads=1,
+    logger="none",
+    eval_trials=3,
+    eval_seed=123,
+    progress=False,
+    cost_limit=2.5,
+    allocator_window=4,
+    acquisition="ei",
+    min_share=0.2,
+    reward_weight=0.7,
+    cost_weight=1.3,
+    lagrangian_lr=0.4,
+    lagrangian_init=0.3,
+    lagrangian_max=7.0,
+    lagrangian_max_step=0.02,
+    budget_horizon="discounted",
+    cost_penalty=2.0,
+    actor_lr=1e-3,
+    critic_lr=2e-3,
+    epochs=2,
+    minibatches=1,
+    clip_epsilon=0.3,
+    entropy_coeff=0.02,
+    gamma=0.95,
+    gae_lambda=0.9,
+    max_grad_norm=5.0,
+    hidden=(16, 8),
+    init_log_std=-1.0,
+    target_kl=0.02,
+    tracking="legged",
 )
 
 
@@ -88,8 +117,9 @@ class Built:
         self.env = build_env(self.config)
         self.policy, self.update = build_policy_and_update(self.config, self.env)
         self.allocator = build_allocator(self.config, self.env.base_env.n_agents)
-        self.trainer = Trainer(self.config, self.env, self.policy, self.update,
-                               allocator=self.allocator)
+        self.trainer = Trainer(
+            self.config, self.env, self.policy, self.update, allocator=self.allocator
+        )
 
     def run(self):
         """train() with the collector and the evaluation recorded instead of run."""
@@ -167,8 +197,9 @@ def _check_resume(b, _):
     trainer.frames = 42
     trainer._last_good = trainer._state()
     trainer.save_checkpoint()
-    config = parse_config(["--resume", str(trainer.run_dir)], description="",
-                          defaults=TrainConfig())
+    config = parse_config(
+        ["--resume", str(trainer.run_dir)], description="", defaults=TrainConfig()
+    )
     resumed = Trainer(config, b.env, b.policy, b.update, allocator=b.allocator)
     assert config.resume == str(trainer.run_dir) and resumed.frames == 42
 
@@ -195,8 +226,9 @@ def _check_init_from(b, _):
     source.trainer._last_good = source.trainer._state()
     path = source.trainer.save_checkpoint()
     fresh = Built.__new__(Built)
-    config = TrainConfig(method="safe_happo", run_dir=str(path.parent / "tuned"),
-                         init_from=str(path), **NON_DEFAULT)
+    config = TrainConfig(
+        method="safe_happo", run_dir=str(path.parent / "tuned"), init_from=str(path), **NON_DEFAULT
+    )
     from torchrl_collab.training import build_env
 
     env = build_env(config)
@@ -213,13 +245,17 @@ def _check_method(b, _):
     from torchrl_collab.allocation import EIAllocator, UniformAllocator
     from torchrl_collab.objectives import MACPOUpdate, MAPPOUpdate, SequentialHAPPOUpdate
 
-    kinds = {m: (type(b(m).update), type(b(m).allocator)) for m in
-             ("safe_happo", "uca", "happo", "mappo", "macpo")}
-    assert kinds == {"safe_happo": (SequentialHAPPOUpdate, EIAllocator),
-                     "uca": (SequentialHAPPOUpdate, UniformAllocator),
-                     "happo": (SequentialHAPPOUpdate, type(None)),
-                     "mappo": (MAPPOUpdate, type(None)),
-                     "macpo": (MACPOUpdate, EIAllocator)}
+    kinds = {
+        m: (type(b(m).update), type(b(m).allocator))
+        for m in ("safe_happo", "uca", "happo", "mappo", "macpo")
+    }
+    assert kinds == {
+        "safe_happo": (SequentialHAPPOUpdate, EIAllocator),
+        "uca": (SequentialHAPPOUpdate, UniformAllocator),
+        "happo": (SequentialHAPPOUpdate, type(None)),
+        "mappo": (MAPPOUpdate, type(None)),
+        "macpo": (MACPOUpdate, EIAllocator),
+    }
     assert b("safe_happo").update.lagrangian and not b("happo").update.lagrangian
 
 
@@ -236,80 +272,112 @@ CHECKS = {
     "total_frames": lambda b, v: b("safe_happo").recorded["collector"]["total_frames"] == v,
     "num_envs": lambda b, v: b("safe_happo").env.batch_size == (v,),
     "rollout_steps": lambda b, v: (
-        b("safe_happo").recorded["collector"]["frames_per_batch"] == NON_DEFAULT["num_envs"] * v),
+        b("safe_happo").recorded["collector"]["frames_per_batch"] == NON_DEFAULT["num_envs"] * v
+    ),
     "seed": lambda b, v: (
         b("safe_happo").env.base_env._generator.initial_seed() == v
         and b("safe_happo").update.generator.initial_seed() == v
         and b("mappo").update.generator.initial_seed() == v
-        and b("safe_happo").allocator._generator.initial_seed() == v),
-    "run_dir": lambda b, v: (str(b("safe_happo").trainer.run_dir) == b("safe_happo").config.run_dir
-                             and (b("safe_happo").trainer.run_dir / "summary.json").is_file()),
+        and b("safe_happo").allocator._generator.initial_seed() == v
+    ),
+    "run_dir": lambda b, v: (
+        str(b("safe_happo").trainer.run_dir) == b("safe_happo").config.run_dir
+        and (b("safe_happo").trainer.run_dir / "summary.json").is_file()
+    ),
     "resume": lambda b, v: _check_resume(b("safe_happo"), v),
     "device": lambda b, v: _check_device(b, v),
     "num_threads": lambda b, v: b("safe_happo").env.base_env.batch.nthread == v,
     "logger": lambda b, v: b("safe_happo").trainer.logger is None,
     "eval_trials": lambda b, v: b("safe_happo").recorded["evaluate"]["trials"] == v,
     "eval_seed": lambda b, v: b("safe_happo").recorded["evaluate"]["seed"] == v,
-    "progress": lambda b, v: __import__(
-        "torchrl_collab.training.trainer", fromlist=["_"])._progress(b("safe_happo").config,
-                                                                     0) is None,
+    "progress": lambda b, v: (
+        __import__("torchrl_collab.training.trainer", fromlist=["_"])._progress(
+            b("safe_happo").config, 0
+        )
+        is None
+    ),
     "cost_limit": lambda b, v: (
         lambda row, budgets: row["d"] == v and float(budgets.sum()) == pytest.approx(v)
     )(*b("uca").budgets_of_one_iteration()),
     "allocator_window": lambda b, v: b("safe_happo").allocator.window == v,
     "acquisition": lambda b, v: b("macpo").allocator.acquisition == v,
     "min_share": lambda b, v: b("safe_happo").allocator.min_share == v,
-    "reward_weight": lambda b, v: (b("safe_happo").allocator.reward_weight == v
-                                   and b("uca").allocator.reward_weight == v),
-    "cost_weight": lambda b, v: (b("safe_happo").allocator.cost_weight == v
-                                 and b("uca").allocator.cost_weight == v),
+    "reward_weight": lambda b, v: (
+        b("safe_happo").allocator.reward_weight == v and b("uca").allocator.reward_weight == v
+    ),
+    "cost_weight": lambda b, v: (
+        b("safe_happo").allocator.cost_weight == v and b("uca").allocator.cost_weight == v
+    ),
     "lagrangian_lr": lambda b, v: all(
-        loss.multiplier.lr == v for loss in b("safe_happo").update.losses),
+        loss.multiplier.lr == v for loss in b("safe_happo").update.losses
+    ),
     "lagrangian_init": lambda b, v: all(
-        loss.multiplier.value.item() == pytest.approx(v) for loss in b("uca").update.losses),
+        loss.multiplier.value.item() == pytest.approx(v) for loss in b("uca").update.losses
+    ),
     "lagrangian_max": lambda b, v: all(
-        loss.multiplier.max_value == v for loss in b("safe_happo").update.losses),
+        loss.multiplier.max_value == v for loss in b("safe_happo").update.losses
+    ),
     "lagrangian_max_step": lambda b, v: all(
-        loss.multiplier.max_step == v for loss in b("safe_happo").update.losses),
-    "budget_horizon": lambda b, v: (b("safe_happo").update.budget_horizon == v
-                                    and b("macpo").update.budget_horizon == v),
-    "cost_penalty": lambda b, v: (_penalty(b("happo").env) == [v]
-                                  and _penalty(b("mappo").env) == [v]
-                                  and _penalty(b("safe_happo").env) == []),
+        loss.multiplier.max_step == v for loss in b("safe_happo").update.losses
+    ),
+    "budget_horizon": lambda b, v: (
+        b("safe_happo").update.budget_horizon == v and b("macpo").update.budget_horizon == v
+    ),
+    "cost_penalty": lambda b, v: (
+        _penalty(b("happo").env) == [v]
+        and _penalty(b("mappo").env) == [v]
+        and _penalty(b("safe_happo").env) == []
+    ),
     "actor_lr": lambda b, v: (
         all(_lr(o) == v for o in b("safe_happo").update.actor_optimizers)
-        and _lr(b("mappo").update.optimizer) == v),
+        and _lr(b("mappo").update.optimizer) == v
+    ),
     "critic_lr": lambda b, v: all(
-        _lr(o) == v for m in ("safe_happo", "macpo") for o in b(m).update.critic_optimizers),
-    "epochs": lambda b, v: (b("safe_happo").update.num_epochs == v
-                            and b("safe_happo").update.critic_epochs == v
-                            and b("mappo").update.num_epochs == v
-                            and b("macpo").update.critic_epochs == v),
-    "minibatches": lambda b, v: (b("safe_happo").update.num_minibatches == v
-                                 and b("mappo").update.num_minibatches == v
-                                 and b("macpo").update.critic_minibatches == v),
+        _lr(o) == v for m in ("safe_happo", "macpo") for o in b(m).update.critic_optimizers
+    ),
+    "epochs": lambda b, v: (
+        b("safe_happo").update.num_epochs == v
+        and b("safe_happo").update.critic_epochs == v
+        and b("mappo").update.num_epochs == v
+        and b("macpo").update.critic_epochs == v
+    ),
+    "minibatches": lambda b, v: (
+        b("safe_happo").update.num_minibatches == v
+        and b("mappo").update.num_minibatches == v
+        and b("macpo").update.critic_minibatches == v
+    ),
     "clip_epsilon": lambda b, v: (
         b("safe_happo").update.losses[0].clip_epsilon.item() == pytest.approx(v)
-        and b("mappo").update.loss.clip_epsilon.item() == pytest.approx(v)),
+        and b("mappo").update.loss.clip_epsilon.item() == pytest.approx(v)
+    ),
     "entropy_coeff": lambda b, v: (
         b("safe_happo").update.losses[0].entropy_coeff.item() == pytest.approx(v)
-        and b("mappo").update.loss.entropy_coeff.item() == pytest.approx(v)),
-    "gamma": lambda b, v: (b("safe_happo").update.estimator.gamma == v
-                           and b("macpo").update.gamma == v
-                           and b("mappo").update.loss.value_estimator.gamma.item()
-                           == pytest.approx(v)),
-    "gae_lambda": lambda b, v: (b("safe_happo").update.estimator.lmbda == v
-                                and b("macpo").update.estimator.lmbda == v
-                                and b("mappo").update.loss.value_estimator.lmbda.item()
-                                == pytest.approx(v)),
+        and b("mappo").update.loss.entropy_coeff.item() == pytest.approx(v)
+    ),
+    "gamma": lambda b, v: (
+        b("safe_happo").update.estimator.gamma == v
+        and b("macpo").update.gamma == v
+        and b("mappo").update.loss.value_estimator.gamma.item() == pytest.approx(v)
+    ),
+    "gae_lambda": lambda b, v: (
+        b("safe_happo").update.estimator.lmbda == v
+        and b("macpo").update.estimator.lmbda == v
+        and b("mappo").update.loss.value_estimator.lmbda.item() == pytest.approx(v)
+    ),
     "max_grad_norm": lambda b, v: all(
-        b(m).update.max_grad_norm == v for m in ("safe_happo", "mappo", "macpo")),
-    "hidden": lambda b, v: (_sizes(b("safe_happo").policy.actors[0])[:-1] == list(v)
-                            and _sizes(b("safe_happo").update.reward_critic)[:-1] == list(v)
-                            and _sizes(b("mappo").policy)[:-1] == list(v)),
+        b(m).update.max_grad_norm == v for m in ("safe_happo", "mappo", "macpo")
+    ),
+    "hidden": lambda b, v: (
+        _sizes(b("safe_happo").policy.actors[0])[:-1] == list(v)
+        and _sizes(b("safe_happo").update.reward_critic)[:-1] == list(v)
+        and _sizes(b("mappo").policy)[:-1] == list(v)
+    ),
     "init_log_std": lambda b, v: all(
-        torch.equal(p, torch.full_like(p, v)) for m in ("safe_happo", "mappo")
-        for name, p in b(m).policy.named_parameters() if "state_independent_scale" in name),
+        torch.equal(p, torch.full_like(p, v))
+        for m in ("safe_happo", "mappo")
+        for name, p in b(m).policy.named_parameters()
+        if "state_independent_scale" in name
+    ),
     "target_kl": lambda b, v: b("macpo").update.target_kl == v,
     "tracking": lambda b, v: b("safe_happo").env.base_env.controller.lag is not None,
     "robot": lambda b, v: _check_robot(b, v),
@@ -321,8 +389,14 @@ def test_every_field_has_a_check():
     import dataclasses
 
     assert set(CHECKS) == {f.name for f in dataclasses.fields(TrainConfig)}
-    assert set(NON_DEFAULT) == set(CHECKS) - {"method", "run_dir", "resume", "device", "robot",
-                                              "init_from"}
+    assert set(NON_DEFAULT) == set(CHECKS) - {
+        "method",
+        "run_dir",
+        "resume",
+        "device",
+        "robot",
+        "init_from",
+    }
 
 
 @pytest.mark.parametrize("name", sorted(CHECKS))

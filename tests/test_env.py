@@ -63,7 +63,7 @@ def test_layout_shapes_and_partner_blocks():
     assert torch.equal(obs[:, 1, F:], obs[:, 0, :F])
     # own position in the block is the raw position entry
     x = ROBOT_FEATURES.index("x")
-    assert torch.equal(obs[..., x:x + 2], td["agents", "position"])
+    assert torch.equal(obs[..., x : x + 2], td["agents", "position"])
     assert td["state"].shape == (3, n * F + 5)
     assert torch.equal(td["state"][:, :F], obs[:, 0, :F])
     # the payload sits halfway between the two robots (rod anchors at its ends)
@@ -89,8 +89,10 @@ def test_initial_states_lie_in_the_start_region_and_are_collision_free():
 def _actions(env, steps, seed):
     gen = torch.Generator().manual_seed(seed)
     high = torch.as_tensor(env.team.robot.command_bounds, dtype=torch.float32)
-    return [(2 * torch.rand(env.num_envs, env.n_agents, 3, generator=gen) - 1) * high
-            for _ in range(steps)]
+    return [
+        (2 * torch.rand(env.num_envs, env.n_agents, 3, generator=gen) - 1) * high
+        for _ in range(steps)
+    ]
 
 
 def _run(env, actions):
@@ -133,7 +135,9 @@ def test_partial_reset_touches_only_the_requested_envs():
     assert torch.equal(after["agents", "observation"][keep], before["agents", "observation"][keep])
     assert torch.equal(after["step_count"][keep], before["step_count"][keep])
     assert (after["step_count"][[0, 2]] == 0).all()
-    assert not torch.equal(after["payload", "position"][[0, 2]], before["payload", "position"][[0, 2]])
+    assert not torch.equal(
+        after["payload", "position"][[0, 2]], before["payload", "position"][[0, 2]]
+    )
     # the simulations themselves (not only the returned data) were left alone
     qpos = torch.from_numpy(env.batch.bind("qpos"))
     assert torch.allclose(qpos[keep][:, :2].float(), before["agents", "position"][keep, 0])
@@ -149,9 +153,13 @@ def test_truncation_at_the_step_limit():
 
 def _scene_starting_at_destination():
     gate = make_scene("gate")
-    return TransportScene(name="at_goal", obstacles=gate.obstacles,
-                          start=Region(gate.destination, (0.05, 0.05)),
-                          destination=gate.destination, bounds=gate.bounds)
+    return TransportScene(
+        name="at_goal",
+        obstacles=gate.obstacles,
+        start=Region(gate.destination, (0.05, 0.05)),
+        destination=gate.destination,
+        bounds=gate.bounds,
+    )
 
 
 def test_arrival_terminates_without_truncation():
@@ -188,10 +196,15 @@ def test_out_of_range_actions_are_clipped():
 def _drive_forward(heading, steps=40):
     """Drive a team placed at (-2, 0), robots facing +x, straight at the gate."""
     gate = make_scene("gate")
-    scene = TransportScene(name="gate_fixed", obstacles=gate.obstacles,
-                           start=Region((-2.0, 0.0), (0.0, 0.0)), destination=gate.destination,
-                           bounds=gate.bounds, heading_range=(heading, heading),
-                           robot_yaw_range=(0.0, 0.0))
+    scene = TransportScene(
+        name="gate_fixed",
+        obstacles=gate.obstacles,
+        start=Region((-2.0, 0.0), (0.0, 0.0)),
+        destination=gate.destination,
+        bounds=gate.bounds,
+        heading_range=(heading, heading),
+        robot_yaw_range=(0.0, 0.0),
+    )
     env = make_env(scene, num_envs=1, seed=0)
     td = env.reset()
     collided = 0.0
@@ -259,7 +272,7 @@ def test_forest_layouts_differ_between_envs_and_resets():
     assert not torch.equal(env.obstacle_layout, first)
     # range finders see the trees: readings are in (0, cutoff]
     td = env.rollout(2)
-    ranges = td["agents", "observation"][..., len(ROBOT_FEATURES):len(ROBOT_FEATURES) + 8]
+    ranges = td["agents", "observation"][..., len(ROBOT_FEATURES) : len(ROBOT_FEATURES) + 8]
     assert (ranges > 0).all() and (ranges <= env.range_cutoff).all() and (ranges < 3.0).any()
 
 

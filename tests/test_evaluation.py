@@ -14,10 +14,15 @@ from torchrl_collab.plotting import plot_allocation, plot_training_curves, plot_
 def _fixed_gate(heading: float) -> TransportScene:
     """The gate with the team placed at (-2, 0), robots facing +x, rod at ``heading``."""
     gate = make_scene("gate")
-    return TransportScene(name="gate", obstacles=gate.obstacles,
-                          start=Region((-2.0, 0.0), (0.0, 0.0)), destination=gate.destination,
-                          bounds=gate.bounds, heading_range=(heading, heading),
-                          robot_yaw_range=(0.0, 0.0))
+    return TransportScene(
+        name="gate",
+        obstacles=gate.obstacles,
+        start=Region((-2.0, 0.0), (0.0, 0.0)),
+        destination=gate.destination,
+        bounds=gate.bounds,
+        heading_range=(heading, heading),
+        robot_yaw_range=(0.0, 0.0),
+    )
 
 
 def forward(td):
@@ -58,8 +63,17 @@ def test_row_json_has_the_table_keys(tmp_path):
     path = tmp_path / "eval.json"
     result.save(path)
     row = json.loads(path.read_text())
-    assert set(row) == {"collision_rate", "arrival_rate", "straightness", "time_s", "trials",
-                        "scene", "reached_rate", "fell_rate", "robot"}
+    assert set(row) == {
+        "collision_rate",
+        "arrival_rate",
+        "straightness",
+        "time_s",
+        "trials",
+        "scene",
+        "reached_rate",
+        "fell_rate",
+        "robot",
+    }
     assert row["trials"] == 3 and row["scene"] == "gate" and row["time_s"] == pytest.approx(35.0)
     assert row["robot"] == "planar" and row["fell_rate"] == 0.0
 
@@ -79,9 +93,14 @@ def test_figures_are_written(tmp_path):
     forest = evaluate(still, scene="forest", trials=2, seed=0)
     assert forest.obstacle_layout.shape == (2, 6, 2)
     assert _is_png(plot_trajectories(forest, tmp_path / "forest.png"))
-    curves = {"a": {"frames": [0, 10, 20], "reward": [0, 1, 2], "cost": [3, 2, 1]},
-              "b": {"frames": [0, 10, 20], "reward": [0, 2, 1], "cost": [1, 1, 1]}}
+    curves = {
+        "a": {"frames": [0, 10, 20], "reward": [0, 1, 2], "cost": [3, 2, 1]},
+        "b": {"frames": [0, 10, 20], "reward": [0, 2, 1], "cost": [1, 1, 1]},
+    }
     assert _is_png(plot_training_curves(curves, tmp_path / "curves.png"))
-    history = {"frames": [0, 10], "shares": [[0.5, 0.5], [0.7, 0.3]],
-               "lambdas": [[0.0, 0.0], [0.1, 0.2]]}
+    history = {
+        "frames": [0, 10],
+        "shares": [[0.5, 0.5], [0.7, 0.3]],
+        "lambdas": [[0.0, 0.0], [0.1, 0.2]],
+    }
     assert _is_png(plot_allocation(history, tmp_path / "alloc.png"))

@@ -39,8 +39,9 @@ def test_spacing_cost_transform_matches_the_stretch_and_sums_per_episode(load_ex
     extend = load_example("extend_loss")
     env = make_env("gate", num_envs=3, seed=0, max_steps=5, num_threads=1)
     anchors = torch.as_tensor(env.base_env.team.anchors())
-    env.append_transform(extend.SpacingCost(torch.cdist(anchors, anchors), tolerance=0.002,
-                                            weight=2.0))
+    env.append_transform(
+        extend.SpacingCost(torch.cdist(anchors, anchors), tolerance=0.002, weight=2.0)
+    )
     check_env_specs(env)  # the transform's specs match what it writes
     td = env.rollout(12, break_when_any_done=False)  # episodes of 5 steps, then resets
     nxt = td["next"]
@@ -48,8 +49,9 @@ def test_spacing_cost_transform_matches_the_stretch_and_sums_per_episode(load_ex
     stretch = ((position[..., 0, :] - position[..., 1, :]).norm(dim=-1) - 1.2).abs()
     term = 2.0 * (stretch > 0.002).float().unsqueeze(-1)
     torch.testing.assert_close(nxt["cost_terms", "spacing"], term)
-    torch.testing.assert_close(nxt["agents", "cost_spacing"],
-                               term.unsqueeze(-2).expand(3, 12, 2, 1))
+    torch.testing.assert_close(
+        nxt["agents", "cost_spacing"], term.unsqueeze(-2).expand(3, 12, 2, 1)
+    )
     assert term.sum() > 0  # the tolerance is tight enough to be hit
     # the episode sum restarts after each episode end (steps 0-4, 5-9, 10-11)
     expected = torch.cat([term[:, a:b].cumsum(1) for a, b in ((0, 5), (5, 10), (10, 12))], 1)
@@ -61,8 +63,7 @@ def test_spacing_cost_transform_matches_the_stretch_and_sums_per_episode(load_ex
 
 def test_extend_loss(tmp_path, load_example, read_json):
     # an unreachable spacing limit and a slack paper limit: only the spacing multipliers rise
-    argv = ["--smoke", "--run-dir", str(tmp_path), "--spacing-limit", "-50", "--cost-limit",
-            "1000"]
+    argv = ["--smoke", "--run-dir", str(tmp_path), "--spacing-limit", "-50", "--cost-limit", "1000"]
     result, history = load_example("extend_loss").main(argv)
     last = history[-1]
     for i in range(2):
@@ -75,7 +76,8 @@ def test_extend_loss(tmp_path, load_example, read_json):
             horizon = row["budget_horizon"]
             assert 1 <= horizon <= 100
             assert row[f"agents/budget_per_step{suffix}/0"] == pytest.approx(
-                row[f"agents/budget{suffix}/0"] / horizon, rel=1e-4)
+                row[f"agents/budget{suffix}/0"] / horizon, rel=1e-4
+            )
         assert math.isfinite(row["critic/loss_cost_spacing_critic"])
     assert last["J/spacing"] >= 0 and last["d/spacing"] == pytest.approx(-50 - last["J/spacing"])
     assert len(read_json(tmp_path / "history.json")) == len(history)
@@ -106,21 +108,24 @@ def test_collision_penalty_becomes_a_cost(load_example):
     reward = torch.tensor([[0.5], [0.5]]).expand(2, 2, 1).clone()
     penalty = torch.tensor([[-2.0], [0.0]]).expand(2, 2, 1).clone()  # env 0: two contacts
     root = transform._reset(TensorDict(), TensorDict({"agents": TensorDict({}, [2, 2])}, [2]))
-    nxt = TensorDict({("agents", "reward"): reward, ("agents", "info", "collision_rew"): penalty},
-                     [2])
+    nxt = TensorDict(
+        {("agents", "reward"): reward, ("agents", "info", "collision_rew"): penalty}, [2]
+    )
     nxt = transform._step(root, nxt)
     torch.testing.assert_close(nxt["agents", "cost"], -penalty)  # a cost, >= 0
     torch.testing.assert_close(nxt["agents", "reward"], reward - penalty)  # no longer a penalty
     again = transform._step(nxt, nxt.clone())
-    torch.testing.assert_close(again["agents", "episode_cost"], torch.tensor(
-        [[4.0], [0.0]]).expand(2, 2, 1))
+    torch.testing.assert_close(
+        again["agents", "episode_cost"], torch.tensor([[4.0], [0.0]]).expand(2, 2, 1)
+    )
 
 
 def test_other_env_vmas(tmp_path, load_example, read_json):
     pytest.importorskip("vmas", reason="the VMAS example needs `pip install vmas`")
     result, history = load_example("other_env").main(["--smoke", "--run-dir", str(tmp_path)])
     assert {"passed_rate", "collision_rate", "episode_reward", "episode_cost"} <= set(
-        read_json(tmp_path / "eval.json"))
+        read_json(tmp_path / "eval.json")
+    )
     assert 0 <= result["collision_rate"] <= 100 and result["episode_cost"] >= 0
     for row in history:
         assert row["agents/budget/0"] + row["agents/budget/1"] == pytest.approx(row["d"])

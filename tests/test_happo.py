@@ -109,8 +109,13 @@ def test_lagrangian_hybrid_advantage(rescale):
         if not key.startswith("loss_"):
             assert not value.requires_grad, key
     # without the per-call L_C the rest is unchanged (SequentialHAPPOUpdate measures its own)
-    quiet = HAPPOLoss(actor, lagrangian=True, multiplier_init=lam, rescale_advantage=rescale,
-                      report_cost_surrogate=False)
+    quiet = HAPPOLoss(
+        actor,
+        lagrangian=True,
+        multiplier_init=lam,
+        rescale_advantage=rescale,
+        report_cost_surrogate=False,
+    )
     quiet.set_budget(3.0)
     out, out_quiet = ours(td), quiet(td)  # (td's advantage is the hybrid one by now)
     assert "cost_surrogate" not in out_quiet.keys() and "cost_surrogate" not in quiet.out_keys
@@ -238,8 +243,12 @@ def test_no_private_torchrl_method_is_overridden():
     # private hook (_log_weight, _set_in_keys, _maybe_normalize_advantage...) cannot
     # silently change it. _AcceptedKeys is TorchRL's documented way to add keys.
     overridden = [
-        name for name, value in vars(HAPPOLoss).items()
-        if name.startswith("_") and not name.startswith("__") and hasattr(ClipPPOLoss, name)
-        and (callable(value) or isinstance(value, property)) and name != "_AcceptedKeys"
+        name
+        for name, value in vars(HAPPOLoss).items()
+        if name.startswith("_")
+        and not name.startswith("__")
+        and hasattr(ClipPPOLoss, name)
+        and (callable(value) or isinstance(value, property))
+        and name != "_AcceptedKeys"
     ]
     assert overridden == []

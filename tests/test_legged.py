@@ -18,8 +18,15 @@ from torchrl_collab.envs.go2 import joint_names, leg_fk, leg_ik
 from torchrl_collab.envs.legged import TRUNK_HEIGHT, quat_rotate, quat_rotate_inverse, quat_yaw
 from torchrl_collab.envs.scenes import Obstacle, Region, TransportScene
 
-OPEN = TransportScene("open", (), Region((0.0, 0.0), (0.2, 0.2)), (50.0, 0.0), (-5, 5, -5, 5),
-                      heading_range=(math.pi / 2, math.pi / 2), robot_yaw_range=(0.0, 0.0))
+OPEN = TransportScene(
+    "open",
+    (),
+    Region((0.0, 0.0), (0.2, 0.2)),
+    (50.0, 0.0),
+    (-5, 5, -5, 5),
+    heading_range=(math.pi / 2, math.pi / 2),
+    robot_yaw_range=(0.0, 0.0),
+)
 
 
 def legged(scene=OPEN, num_envs=2, **kw):
@@ -74,9 +81,14 @@ def _ancestor(m, body, root):
 
 def test_leg_ik_inverts_fk_over_the_workspace():
     gen = torch.Generator().manual_seed(0)
-    q = torch.stack([torch.empty(500).uniform_(-0.5, 0.5, generator=gen),
-                     torch.empty(500).uniform_(0.0, 1.5, generator=gen),
-                     torch.empty(500).uniform_(-2.5, -0.9, generator=gen)], -1).double()
+    q = torch.stack(
+        [
+            torch.empty(500).uniform_(-0.5, 0.5, generator=gen),
+            torch.empty(500).uniform_(0.0, 1.5, generator=gen),
+            torch.empty(500).uniform_(-2.5, -0.9, generator=gen),
+        ],
+        -1,
+    ).double()
     for side in (1.0, -1.0):
         s = torch.full((500,), side, dtype=torch.float64)
         foot = leg_fk(q, side=s)
@@ -130,8 +142,9 @@ def test_constant_command_is_tracked(command):
     dt = env.control_dt
     late = slice(4, None)
     d = (pos[1:] - pos[:-1])[late]
-    heading = (yaw[:-1] + 0.5 * torch.remainder(yaw[1:] - yaw[:-1] + math.pi, 2 * math.pi)
-               - 0.5 * math.pi)[late]
+    heading = (
+        yaw[:-1] + 0.5 * torch.remainder(yaw[1:] - yaw[:-1] + math.pi, 2 * math.pi) - 0.5 * math.pi
+    )[late]
     vx = (heading.cos() * d[..., 0] + heading.sin() * d[..., 1]) / dt
     vy = (-heading.sin() * d[..., 0] + heading.cos() * d[..., 1]) / dt
     wz = (torch.remainder(yaw[1:] - yaw[:-1] + math.pi, 2 * math.pi) - math.pi)[late] / dt
@@ -166,9 +179,15 @@ def test_shove_that_tips_a_robot_is_a_fall_and_spares_the_other_envs():
 
 
 def test_touching_an_obstacle_counts_for_any_team_part():
-    wall = TransportScene("wall", (Obstacle("box", (0.75, 0.0), (0.05, 2.0)),),
-                          Region((0.0, 0.0), (0.01, 0.01)), (5.0, 0.0), (-3, 3, -3, 3),
-                          heading_range=(math.pi / 2, math.pi / 2), robot_yaw_range=(0.0, 0.0))
+    wall = TransportScene(
+        "wall",
+        (Obstacle("box", (0.75, 0.0), (0.05, 2.0)),),
+        Region((0.0, 0.0), (0.01, 0.01)),
+        (5.0, 0.0),
+        (-3, 3, -3, 3),
+        heading_range=(math.pi / 2, math.pi / 2),
+        robot_yaw_range=(0.0, 0.0),
+    )
     env = legged(wall, num_envs=1)
     td = run(env, [0.6, 0.0, 0.0], steps=8)
     assert td["agents", "collision"].sum() > 0
@@ -180,7 +199,9 @@ def test_legged_env_specs_and_keys_match_the_planar_team():
     legs = make_env("gate", num_envs=3, seed=0, robot="go2", num_threads=1)
     check_env_specs(legs)
     flat = make_env("gate", num_envs=3, seed=0, num_threads=1)
-    assert set(legs.observation_spec.keys(True, True)) == set(flat.observation_spec.keys(True, True))
+    assert set(legs.observation_spec.keys(True, True)) == set(
+        flat.observation_spec.keys(True, True)
+    )
     assert legs.full_action_spec == flat.full_action_spec
 
 
@@ -219,8 +240,9 @@ def test_gait_controller_rejects_bad_settings():
 
 def test_legged_team_of_one_and_of_three():
     for n in (1, 3):
-        env = TransportEnv(OPEN, num_envs=1, robot="go2", seed=0, num_threads=1,
-                           team=TeamSpec(n_robots=n))
+        env = TransportEnv(
+            OPEN, num_envs=1, robot="go2", seed=0, num_threads=1, team=TeamSpec(n_robots=n)
+        )
         td = run(env, [0.0, 0.0, 0.0], steps=3)
         assert td["agents", "position"].shape[-2] == n and not td["agents", "fell"].any()
 
@@ -267,13 +289,21 @@ def test_policy_adapter_runs_an_exported_policy(tmp_path, kind):
         pytest.importorskip("onnxruntime", reason="the optional 'onnx' extra is not installed")
         pytest.importorskip("onnx", reason="torch.onnx.export needs the onnx package")
         path = tmp_path / "walk.onnx"
-        torch.onnx.export(net, (torch.zeros(4, 45),), str(path), input_names=["obs"],
-                          dynamic_axes={"obs": {0: "batch"}}, dynamo=False)
+        torch.onnx.export(
+            net,
+            (torch.zeros(4, 45),),
+            str(path),
+            input_names=["obs"],
+            dynamic_axes={"obs": {0: "batch"}},
+            dynamo=False,
+        )
     else:
         path = tmp_path / "walk.pt2"
         batch = torch.export.Dim("batch", min=1)
-        torch.export.save(torch.export.export(net, (torch.zeros(4, 45),),
-                                              dynamic_shapes={"input": {0: batch}}), str(path))
+        torch.export.save(
+            torch.export.export(net, (torch.zeros(4, 45),), dynamic_shapes={"input": {0: batch}}),
+            str(path),
+        )
     controller = LocomotionPolicyController(path, action_scale=(0.125, 0.25, 0.25))
     env = legged(num_envs=2, controller=controller)
     td = run(env, [0.3, 0.0, 0.0], steps=3)
@@ -290,8 +320,9 @@ def test_policy_adapter_runs_an_exported_policy(tmp_path, kind):
 
 def test_policy_adapter_joint_order_and_bad_input(tmp_path):
     order = [f"{leg}_{j}" for j in ("hip", "thigh", "calf") for leg in ("FL", "FR", "RL", "RR")]
-    controller = LocomotionPolicyController(_Constant(1.0), joint_order=order,
-                                            action_scale=list(range(1, 13)))
+    controller = LocomotionPolicyController(
+        _Constant(1.0), joint_order=order, action_scale=list(range(1, 13))
+    )
     env = legged(num_envs=1, controller=controller)
     env.reset()
     targets = controller.joint_targets()[0, 0]

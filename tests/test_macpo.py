@@ -102,8 +102,9 @@ def test_macpo_step_respects_its_kl_bound(fisher_fraction):
     policy, rc, cc, batch = agents_and_batch()
     olds = [copy.deepcopy(a) for a in policy.actors]
     target_kl = 0.005
-    update = MACPOUpdate(policy, rc, cc, target_kl=target_kl, seed=0,
-                         fisher_fraction=fisher_fraction)
+    update = MACPOUpdate(
+        policy, rc, cc, target_kl=target_kl, seed=0, fisher_fraction=fisher_fraction
+    )
     diag = update(batch, budgets=torch.tensor([5.0, 5.0]))  # generous budgets: feasible
     agents = diag["agents"]
     assert agents["accepted"].tolist() == [1.0, 1.0]
@@ -161,7 +162,8 @@ def test_subsampled_fisher_is_a_strided_estimate_of_the_full_one():
     def fvp(update, sample):
         kl = update._fisher_kl(actor, sample, None)
         grad = torch.nn.utils.parameters_to_vector(
-            torch.autograd.grad(kl, params, create_graph=True))
+            torch.autograd.grad(kl, params, create_graph=True)
+        )
         return torch.nn.utils.parameters_to_vector(torch.autograd.grad(grad @ v, params))
 
     full = MACPOUpdate(policy, rc, cc, fisher_fraction=1.0)

@@ -31,8 +31,13 @@ def critics():
 
 def team_batch(n_agents=2, seed=0, policy=None):
     batch = synthetic_team_batch(
-        6, 10, n_agents=n_agents, observation_dim=OBS, state_dim=STATE,
-        termination_prob=0.05, seed=seed,
+        6,
+        10,
+        n_agents=n_agents,
+        observation_dim=OBS,
+        state_dim=STATE,
+        termination_prob=0.05,
+        seed=seed,
     )
     g = torch.Generator().manual_seed(seed + 1)
     spacing = (torch.rand(6, 10, 1, 1, generator=g) < 0.3).float().expand(6, 10, n_agents, 1)
@@ -58,10 +63,10 @@ def test_constraint_keys_and_budget_table():
     assert constraint_key(("next", "agents", "cost"), "speed") == ("next", "agents", "cost_speed")
     assert constraint_key("cost_value", "cost") == "cost_value"
     names = ("cost", "spacing")
-    table = budget_table(torch.tensor([[1.0, 0.5], [2.0, 0.5]]), n_agents=2,
-                         constraint_names=names)
-    by_name = budget_table({"spacing": [0.5, 0.5], "cost": [1.0, 2.0]}, n_agents=2,
-                           constraint_names=names)
+    table = budget_table(torch.tensor([[1.0, 0.5], [2.0, 0.5]]), n_agents=2, constraint_names=names)
+    by_name = budget_table(
+        {"spacing": [0.5, 0.5], "cost": [1.0, 2.0]}, n_agents=2, constraint_names=names
+    )
     assert torch.equal(table, by_name)
     with pytest.raises(ValueError, match=r"\[n_agents, n_constraints\] = \[2, 2\]"):
         budget_table(torch.ones(2), n_agents=2, constraint_names=names)
@@ -70,8 +75,9 @@ def test_constraint_keys_and_budget_table():
     with pytest.raises(ValueError, match=r"budgets\['spacing'\] must have shape"):
         budget_table({"cost": [1.0, 1.0], "spacing": [1.0]}, n_agents=2, constraint_names=names)
     with pytest.raises(ValueError, match="finite"):
-        budget_table(torch.tensor([[1.0, float("nan")], [1.0, 1.0]]), n_agents=2,
-                     constraint_names=names)
+        budget_table(
+            torch.tensor([[1.0, float("nan")], [1.0, 1.0]]), n_agents=2, constraint_names=names
+        )
 
 
 # -- estimator ------------------------------------------------------------------------
@@ -82,22 +88,43 @@ def test_extra_cost_estimate_equals_a_single_cost_estimator_on_that_key():
     norms = {k: PopArtValueNorm(shape=1) for k in ("reward", "cost", "spacing")}
     for k, norm in norms.items():  # non-trivial statistics, different per critic
         norm.update(torch.randn(64, 1) * (1 + len(k)) + len(k))
-    both = RewardCostGAE(rc, cc, gamma=0.9, lmbda=0.8, reward_value_norm=norms["reward"],
-                         cost_value_norm=norms["cost"], extra_cost_critics={"spacing": sc},
-                         extra_cost_value_norms={"spacing": norms["spacing"]})
-    paper = RewardCostGAE(rc, cc, gamma=0.9, lmbda=0.8, reward_value_norm=norms["reward"],
-                          cost_value_norm=norms["cost"])
-    spacing = RewardCostGAE(rc, sc, gamma=0.9, lmbda=0.8, reward_value_norm=norms["reward"],
-                            cost_value_norm=norms["spacing"])
+    both = RewardCostGAE(
+        rc,
+        cc,
+        gamma=0.9,
+        lmbda=0.8,
+        reward_value_norm=norms["reward"],
+        cost_value_norm=norms["cost"],
+        extra_cost_critics={"spacing": sc},
+        extra_cost_value_norms={"spacing": norms["spacing"]},
+    )
+    paper = RewardCostGAE(
+        rc,
+        cc,
+        gamma=0.9,
+        lmbda=0.8,
+        reward_value_norm=norms["reward"],
+        cost_value_norm=norms["cost"],
+    )
+    spacing = RewardCostGAE(
+        rc,
+        sc,
+        gamma=0.9,
+        lmbda=0.8,
+        reward_value_norm=norms["reward"],
+        cost_value_norm=norms["spacing"],
+    )
     spacing.set_keys(cost=("agents", "cost_spacing"))
     batch = team_batch()
     out, ref_paper, ref_spacing = both(batch.clone()), paper(batch.clone()), spacing(batch.clone())
     for key in ("advantage", "value_target", "cost_advantage", "cost_value_target"):
         torch.testing.assert_close(out["agents", key], ref_paper["agents", key])
-    torch.testing.assert_close(out["agents", "cost_advantage_spacing"],
-                               ref_spacing["agents", "cost_advantage"])
-    torch.testing.assert_close(out["agents", "cost_value_target_spacing"],
-                               ref_spacing["agents", "cost_value_target"])
+    torch.testing.assert_close(
+        out["agents", "cost_advantage_spacing"], ref_spacing["agents", "cost_advantage"]
+    )
+    torch.testing.assert_close(
+        out["agents", "cost_value_target_spacing"], ref_spacing["agents", "cost_value_target"]
+    )
     assert both.cost_names == ("cost", "spacing")
     assert ("next", "agents", "cost_spacing") in both.in_keys
     assert {"cost_value_spacing", ("agents", "cost_advantage_spacing")} <= set(both.out_keys)
@@ -112,15 +139,27 @@ def test_estimator_validates_extra_costs():
     with pytest.raises(ValueError, match="identifiers"):
         RewardCostGAE(rc, cc, extra_cost_critics={"link-stretch": sc})
     with pytest.raises(ValueError, match="its own value key"):
-        RewardCostGAE(rc, cc, extra_cost_critics={"spacing": make_critic(state_dim=STATE,
-                                                                         value_key="cost_value")})
+        RewardCostGAE(
+            rc,
+            cc,
+            extra_cost_critics={"spacing": make_critic(state_dim=STATE, value_key="cost_value")},
+        )
     with pytest.raises(ValueError, match="no critic for"):
-        RewardCostGAE(rc, cc, extra_cost_critics={"spacing": sc},
-                      extra_cost_value_norms={"speed": PopArtValueNorm(shape=1)})
+        RewardCostGAE(
+            rc,
+            cc,
+            extra_cost_critics={"spacing": sc},
+            extra_cost_value_norms={"speed": PopArtValueNorm(shape=1)},
+        )
     shared = PopArtValueNorm(shape=1)
     with pytest.raises(ValueError, match="own ValueNorm"):
-        RewardCostGAE(rc, cc, cost_value_norm=shared, extra_cost_critics={"spacing": sc},
-                      extra_cost_value_norms={"spacing": shared})
+        RewardCostGAE(
+            rc,
+            cc,
+            cost_value_norm=shared,
+            extra_cost_critics={"spacing": sc},
+            extra_cost_value_norms={"spacing": shared},
+        )
 
 
 # -- the loss -------------------------------------------------------------------------
@@ -147,11 +186,15 @@ def test_hybrid_advantage_subtracts_every_constraint_and_rescales_by_their_sum()
     def std(x):
         return (x - x.mean()) / x.std()
 
-    hybrid = (std(td["advantage"]) - 0.5 * std(td["cost_advantage"])
-              - 2.0 * std(td["cost_advantage_spacing"])) / (1 + 0.5 + 2.0)
+    hybrid = (
+        std(td["advantage"])
+        - 0.5 * std(td["cost_advantage"])
+        - 2.0 * std(td["cost_advantage_spacing"])
+    ) / (1 + 0.5 + 2.0)
     out = loss(td)
-    torch.testing.assert_close(out["loss_objective"],
-                               ref(td.clone().set("advantage", hybrid))["loss_objective"])
+    torch.testing.assert_close(
+        out["loss_objective"], ref(td.clone().set("advantage", hybrid))["loss_objective"]
+    )
     assert out["lagrange_multiplier"].item() == 0.5
     assert out["lagrange_multiplier_spacing"].item() == 2.0
     assert out["budget"].item() == 3.0 and out["budget_spacing"].item() == 1.0
@@ -166,8 +209,9 @@ def test_hybrid_advantage_subtracts_every_constraint_and_rescales_by_their_sum()
 
 def test_multipliers_rise_and_fall_independently():
     actor, _ = agent_data()
-    loss = HAPPOLoss(actor, lagrangian=True, gamma=0.9, multiplier_lr=0.5,
-                     extra_costs=("spacing", "speed"))
+    loss = HAPPOLoss(
+        actor, lagrangian=True, gamma=0.9, multiplier_lr=0.5, extra_costs=("spacing", "speed")
+    )
     assert loss.constraint_names == ("cost", "spacing", "speed")
     loss.set_budget(torch.tensor([1.0, 2.0, 4.0]))  # per step: 0.1, 0.2, 0.4
     lam = loss.update_multipliers({"cost": 0.3, "spacing": 0.2, "speed": 0.0})
@@ -209,8 +253,9 @@ def test_loss_validates_extra_costs():
 def spacing_update(n_agents=2, **kwargs):
     policy = policy_of(n_agents)
     rc, cc, sc = critics()
-    update = SequentialHAPPOUpdate(policy, rc, cc, extra_cost_critics={"spacing": sc}, seed=0,
-                                   num_epochs=2, **kwargs)
+    update = SequentialHAPPOUpdate(
+        policy, rc, cc, extra_cost_critics={"spacing": sc}, seed=0, num_epochs=2, **kwargs
+    )
     return policy, update
 
 
@@ -234,12 +279,18 @@ def test_sequential_update_keeps_one_budget_and_multiplier_per_agent_and_constra
     assert (agents["lagrange_multiplier"] == 0).all()  # slack: stayed at 0
     assert torch.isfinite(agents["cost_surrogate_spacing"]).all()
     for i, loss in enumerate(update.losses):  # the diagnostics are the losses' own multipliers
-        torch.testing.assert_close(loss.lagrange_multipliers,
-                                   torch.stack([agents["lagrange_multiplier"][i],
-                                                agents["lagrange_multiplier_spacing"][i]]))
+        torch.testing.assert_close(
+            loss.lagrange_multipliers,
+            torch.stack(
+                [agents["lagrange_multiplier"][i], agents["lagrange_multiplier_spacing"][i]]
+            ),
+        )
     flat = flatten_diagnostics(diag)
-    assert {"agents/lagrange_multiplier_spacing/2", "critic/loss_cost_spacing_critic",
-            "critic/explained_variance_cost_spacing"} <= set(flat)
+    assert {
+        "agents/lagrange_multiplier_spacing/2",
+        "critic/loss_cost_spacing_critic",
+        "critic/explained_variance_cost_spacing",
+    } <= set(flat)
     # the spacing critic has its own optimiser and is trained
     before = [p.detach().clone() for p in update.extra_cost_critics["spacing"].parameters()]
     update(batch, budgets={"cost": budgets[:, 0], "spacing": budgets[:, 1]})
@@ -262,8 +313,9 @@ def test_sequential_update_validates_budgets_and_methods():
         MACPOUpdate(policy, rc, cc, extra_cost_critics={"spacing": sc})
     estimator = RewardCostGAE(rc, cc)
     with pytest.raises(ValueError, match="same extra_cost_critics"):
-        SequentialHAPPOUpdate(policy, rc, cc, estimator=estimator,
-                              extra_cost_critics={"spacing": sc})
+        SequentialHAPPOUpdate(
+            policy, rc, cc, estimator=estimator, extra_cost_critics={"spacing": sc}
+        )
 
 
 def test_single_constraint_update_is_unchanged():

@@ -12,15 +12,37 @@ import pytest
 import torch
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-TINY = ["--num-envs", "4", "--rollout-steps", "25", "--total-frames", "200", "--eval-trials",
-        "2", "--no-progress", "--hidden", "16", "16", "--epochs", "2", "--minibatches", "1"]
+TINY = [
+    "--num-envs",
+    "4",
+    "--rollout-steps",
+    "25",
+    "--total-frames",
+    "200",
+    "--eval-trials",
+    "2",
+    "--no-progress",
+    "--hidden",
+    "16",
+    "16",
+    "--epochs",
+    "2",
+    "--minibatches",
+    "1",
+]
 TABLE_KEYS = {"collision_rate", "arrival_rate", "straightness", "time_s", "trials", "scene"}
 
 
-@pytest.mark.parametrize("recipe, method", [
-    ("gate_safe_happo", "safe_happo"), ("gate_uca", "uca"), ("gate_happo", "happo"),
-    ("gate_mappo", "mappo"), ("gate_macpo", "macpo"),
-])
+@pytest.mark.parametrize(
+    "recipe, method",
+    [
+        ("gate_safe_happo", "safe_happo"),
+        ("gate_uca", "uca"),
+        ("gate_happo", "happo"),
+        ("gate_mappo", "mappo"),
+        ("gate_macpo", "macpo"),
+    ],
+)
 def test_recipe_smoke(recipe, method, tmp_path, capsys, load_recipe):
     run = tmp_path / method
     load_recipe(recipe).main(TINY + ["--run-dir", str(run)])
@@ -43,8 +65,20 @@ def test_evaluate_reads_a_checkpoint(tmp_path, capsys, load_recipe):
     run = tmp_path / "run"
     load_recipe("gate_happo").main(TINY + ["--run-dir", str(run), "--total-frames", "100"])
     out = tmp_path / "eval.json"
-    load_recipe("evaluate").main(["--checkpoint", str(run / "checkpoint.pt"), "--trials", "3",
-                            "--seed", "5", "--json", str(out), "--scene", "gate_narrow"])
+    load_recipe("evaluate").main(
+        [
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--trials",
+            "3",
+            "--seed",
+            "5",
+            "--json",
+            str(out),
+            "--scene",
+            "gate_narrow",
+        ]
+    )
     row = json.loads(out.read_text())
     assert row["trials"] == 3 and row["scene"] == "gate_narrow" and TABLE_KEYS <= set(row)
     assert "| happo |" in capsys.readouterr().out
@@ -64,26 +98,44 @@ def test_bad_flags_exit_with_a_clear_message(capsys, load_recipe):
 
 
 def test_compare_writes_table_and_figure(tmp_path, load_recipe):
-    rows = load_recipe("compare").main(["--methods", "safe_happo", "happo", "--out-dir",
-                                  str(tmp_path)] + TINY)
+    rows = load_recipe("compare").main(
+        ["--methods", "safe_happo", "happo", "--out-dir", str(tmp_path)] + TINY
+    )
     assert set(rows) == {"safe_happo", "happo"}
     assert (tmp_path / "table2.md").read_text().count("\n") == 4
     assert set(json.loads((tmp_path / "table2.json").read_text())) == {"safe_happo", "happo"}
 
 
 def _iterations(run: Path):
-    return [r["iteration"] for r in torch.load(run / "checkpoint.pt", weights_only=False)["history"]]
+    return [
+        r["iteration"] for r in torch.load(run / "checkpoint.pt", weights_only=False)["history"]
+    ]
 
 
 @pytest.mark.slow
 def test_kill_and_resume_loses_at_most_one_iteration(tmp_path):
     run = tmp_path / "run"
-    args = ["--num-envs", "4", "--rollout-steps", "25", "--total-frames", "1000",
-            "--eval-trials", "1", "--no-progress", "--hidden", "16", "--epochs", "1",
-            "--run-dir", str(run)]
+    args = [
+        "--num-envs",
+        "4",
+        "--rollout-steps",
+        "25",
+        "--total-frames",
+        "1000",
+        "--eval-trials",
+        "1",
+        "--no-progress",
+        "--hidden",
+        "16",
+        "--epochs",
+        "1",
+        "--run-dir",
+        str(run),
+    ]
     cmd = [sys.executable, str(RECIPES / "gate_safe_happo.py")]
-    proc = subprocess.Popen(cmd + args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd + args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     deadline = time.time() + 120
     try:
         while time.time() < deadline:
@@ -101,11 +153,16 @@ def test_kill_and_resume_loses_at_most_one_iteration(tmp_path):
         proc.wait()
     done_before = _iterations(run)
     assert 3 <= len(done_before) < 10
-    subprocess.run(cmd + ["--resume", str(run), "--no-progress"], check=True,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+    subprocess.run(
+        cmd + ["--resume", str(run), "--no-progress"],
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        timeout=300,
+    )
     after = _iterations(run)
     assert after == list(range(1, 11))  # 1000 frames / 100 per iteration, none repeated
-    assert after[:len(done_before)] == done_before
+    assert after[: len(done_before)] == done_before
     assert json.loads((run / "summary.json").read_text())["frames"] == 1000
 
 
@@ -118,15 +175,31 @@ def test_planar_checkpoint_transfers_to_the_legged_team(tmp_path, capsys, load_r
     load_recipe("gate_safe_happo").main(TINY + ["--run-dir", str(planar), "--total-frames", "100"])
     capsys.readouterr()
     out = tmp_path / "on_go2.json"
-    load_recipe("evaluate").main(["--checkpoint", str(planar / "checkpoint.pt"), "--trials", "2",
-                            "--robot", "go2", "--json", str(out)])
+    load_recipe("evaluate").main(
+        [
+            "--checkpoint",
+            str(planar / "checkpoint.pt"),
+            "--trials",
+            "2",
+            "--robot",
+            "go2",
+            "--json",
+            str(out),
+        ]
+    )
     row = json.loads(out.read_text())
     assert row["robot"] == "go2" and row["trials"] == 2 and "fell_rate" in row
     assert "fell %" in capsys.readouterr().out
 
-    config = TrainConfig(num_envs=2, hidden=(16, 16), robot="go2", logger="none",
-                         run_dir=str(tmp_path / "tuned"), progress=False,
-                         init_from=str(planar / "checkpoint.pt"))
+    config = TrainConfig(
+        num_envs=2,
+        hidden=(16, 16),
+        robot="go2",
+        logger="none",
+        run_dir=str(tmp_path / "tuned"),
+        progress=False,
+        init_from=str(planar / "checkpoint.pt"),
+    )
     env = build_env(config)
     assert env.base_env.robot == "go2"
     policy, update = build_policy_and_update(config, env)
@@ -139,10 +212,12 @@ def test_planar_checkpoint_transfers_to_the_legged_team(tmp_path, capsys, load_r
 def test_init_from_rejects_a_missing_or_foreign_checkpoint(tmp_path, load_recipe):
     recipe = load_recipe("gate_safe_happo")
     with pytest.raises(FileNotFoundError, match="--init-from"):
-        recipe.main(TINY + ["--run-dir", str(tmp_path / "a"), "--init-from",
-                            str(tmp_path / "none.pt")])
+        recipe.main(
+            TINY + ["--run-dir", str(tmp_path / "a"), "--init-from", str(tmp_path / "none.pt")]
+        )
     happo = tmp_path / "happo"
     load_recipe("gate_happo").main(TINY + ["--run-dir", str(happo), "--total-frames", "100"])
     with pytest.raises(ValueError, match="is a 'happo' run"):
-        recipe.main(TINY + ["--run-dir", str(tmp_path / "b"), "--init-from",
-                            str(happo / "checkpoint.pt")])
+        recipe.main(
+            TINY + ["--run-dir", str(tmp_path / "b"), "--init-from", str(happo / "checkpoint.pt")]
+        )

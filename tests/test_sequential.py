@@ -140,8 +140,10 @@ def test_multipliers_rise_over_budget_and_stay_zero_under():
     for _ in range(3):
         diag = update(batch, budgets=torch.tensor([1e4, 1e4]))  # far below: back to 0, not below
     assert (diag["agents", "lagrange_multiplier"] == 0).all()
-    torch.testing.assert_close(diag["agents", "budget_per_step"],
-                               torch.tensor([1e4, 1e4]) / effective_horizon(0.99, length))
+    torch.testing.assert_close(
+        diag["agents", "budget_per_step"],
+        torch.tensor([1e4, 1e4]) / effective_horizon(0.99, length),
+    )
 
 
 def test_budgets_agents_and_hyperparameters_are_validated():

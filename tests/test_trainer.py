@@ -16,13 +16,23 @@ from torchrl_collab.training import (
 
 
 def _trainer(tmp_path, **overrides):
-    config = TrainConfig(method="safe_happo", num_envs=4, rollout_steps=20, total_frames=400,
-                         eval_trials=1, hidden=(16,), epochs=1, progress=False,
-                         run_dir=str(tmp_path / "run"), **overrides)
+    config = TrainConfig(
+        method="safe_happo",
+        num_envs=4,
+        rollout_steps=20,
+        total_frames=400,
+        eval_trials=1,
+        hidden=(16,),
+        epochs=1,
+        progress=False,
+        run_dir=str(tmp_path / "run"),
+        **overrides,
+    )
     env = build_env(config)
     policy, update = build_policy_and_update(config, env)
-    return Trainer(config, env, policy, update,
-                   allocator=build_allocator(config, env.base_env.n_agents)), env
+    return Trainer(
+        config, env, policy, update, allocator=build_allocator(config, env.base_env.n_agents)
+    ), env
 
 
 class PoisonOnce:
@@ -62,8 +72,9 @@ def test_repeated_divergence_stops_with_a_clear_error(tmp_path):
     assert trainer.rollbacks == trainer.max_rollbacks + 1
     # the checkpoint on disk holds the last good (finite) state
     saved = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    assert all(torch.isfinite(v).all() for v in saved["state"]["update"].values()
-               if v.is_floating_point())
+    assert all(
+        torch.isfinite(v).all() for v in saved["state"]["update"].values() if v.is_floating_point()
+    )
 
 
 def test_estimates_come_from_finished_episodes(tmp_path):
@@ -96,4 +107,6 @@ def test_an_env_other_than_the_transport_env_needs_an_adapter(tmp_path):
     td = env.rollout(3, break_when_any_done=False)
     assert other.episode_statistics(td)["episode/reward"] == 2.0
     assert other.estimates == {"J_R": 2.0, "J_C": 3.0}
-    assert other._state()["env_generator"] is None and other.env_adapter.evaluate(None, config) is None
+    assert (
+        other._state()["env_generator"] is None and other.env_adapter.evaluate(None, config) is None
+    )

@@ -19,27 +19,48 @@ from torchrl_collab.envs import (
 B, N = 4, 2
 
 
-def _pair(*, position_before=None, position_after=None, agents_before=None, agents_after=None,
-          command=None, collision=None, payload_collision=None, step_count=None, done=None,
-          terminated=None, n=N, batch=B):
+def _pair(
+    *,
+    position_before=None,
+    position_after=None,
+    agents_before=None,
+    agents_after=None,
+    command=None,
+    collision=None,
+    payload_collision=None,
+    step_count=None,
+    done=None,
+    terminated=None,
+    n=N,
+    batch=B,
+):
     """A (tensordict, next_tensordict) pair for one step with zero team signals."""
     dest = torch.tensor([[2.0, 0.0]]).expand(batch, 2)
 
     def side(position, agents):
-        td = TensorDict({
-            "destination": dest.clone(),
-            "payload": {"position": position if position is not None else torch.zeros(batch, 2),
-                        "collision": torch.zeros(batch, 1)},
-            "agents": TensorDict({
-                "reward": torch.zeros(batch, n, 1), "cost": torch.zeros(batch, n, 1),
-                "position": agents if agents is not None else torch.zeros(batch, n, 2),
-                "linear_command": torch.zeros(batch, n, 2),
-                "collision": torch.zeros(batch, n, 4),
-            }, batch_size=(batch, n)),
-            "step_count": torch.ones(batch, 1, dtype=torch.int64),
-            "done": torch.zeros(batch, 1, dtype=torch.bool),
-            "terminated": torch.zeros(batch, 1, dtype=torch.bool),
-        }, batch_size=(batch,))
+        td = TensorDict(
+            {
+                "destination": dest.clone(),
+                "payload": {
+                    "position": position if position is not None else torch.zeros(batch, 2),
+                    "collision": torch.zeros(batch, 1),
+                },
+                "agents": TensorDict(
+                    {
+                        "reward": torch.zeros(batch, n, 1),
+                        "cost": torch.zeros(batch, n, 1),
+                        "position": agents if agents is not None else torch.zeros(batch, n, 2),
+                        "linear_command": torch.zeros(batch, n, 2),
+                        "collision": torch.zeros(batch, n, 4),
+                    },
+                    batch_size=(batch, n),
+                ),
+                "step_count": torch.ones(batch, 1, dtype=torch.int64),
+                "done": torch.zeros(batch, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+            },
+            batch_size=(batch,),
+        )
         return td
 
     before, after = side(position_before, agents_before), side(position_after, agents_after)
@@ -60,10 +81,14 @@ def _pair(*, position_before=None, position_after=None, agents_before=None, agen
 
 def test_move_forward_reward_is_an_indicator_of_getting_closer():
     before = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0]])
-    after = torch.tensor([[0.5, 0.0],    # closer: 2 -> 1.5
-                          [-0.5, 0.0],   # farther
-                          [0.0, 0.0],    # unchanged: strict inequality, no reward
-                          [2.0, 1.0]])   # same distance 1 -> 1 on a circle: no reward
+    after = torch.tensor(
+        [
+            [0.5, 0.0],  # closer: 2 -> 1.5
+            [-0.5, 0.0],  # farther
+            [0.0, 0.0],  # unchanged: strict inequality, no reward
+            [2.0, 1.0],
+        ]
+    )  # same distance 1 -> 1 on a circle: no reward
     td, nxt = _pair(position_before=before, position_after=after)
     nxt = MoveForwardReward(weight=2.0)._step(td, nxt)
     assert nxt["reward_terms", "move_forward"].squeeze(-1).tolist() == [2.0, 0.0, 0.0, 0.0]
@@ -95,12 +120,14 @@ def _commands(pairs):
 
 def test_opposing_command_cost_sign_of_the_projections():
     agents = torch.tensor([[[0.0, 0.0], [1.2, 0.0]]] * B)  # link along +x
-    command = _commands([
-        [[1.0, 0.0], [-1.0, 0.0]],   # opposite along the link: cost
-        [[1.0, 0.0], [0.5, 0.0]],    # same direction: no cost
-        [[0.0, 1.0], [0.0, -1.0]],   # opposite but perpendicular to the link: no cost
-        [[1.0, 0.0], [0.0, 0.0]],    # one robot still: product 0, no cost
-    ])
+    command = _commands(
+        [
+            [[1.0, 0.0], [-1.0, 0.0]],  # opposite along the link: cost
+            [[1.0, 0.0], [0.5, 0.0]],  # same direction: no cost
+            [[0.0, 1.0], [0.0, -1.0]],  # opposite but perpendicular to the link: no cost
+            [[1.0, 0.0], [0.0, 0.0]],  # one robot still: product 0, no cost
+        ]
+    )
     td, nxt = _pair(agents_before=agents, command=command)
     nxt = OpposingCommandCost(weight=1.0)._step(td, nxt)
     assert nxt["cost_terms", "opposing_command"].squeeze(-1).tolist() == [1.0, 0.0, 0.0, 0.0]
@@ -173,8 +200,12 @@ def _metrics_path(points, *, arrive_at_end=False, collide_at=None, dt=0.5, max_s
     td = metrics._reset(td, td)
     for k in range(1, len(path)):
         last = k == len(path) - 1
-        _, nxt = _pair(position_after=path[k].expand(1, 2), batch=1,
-                       done=torch.tensor([[last]]), terminated=torch.tensor([[last and arrive_at_end]]))
+        _, nxt = _pair(
+            position_after=path[k].expand(1, 2),
+            batch=1,
+            done=torch.tensor([[last]]),
+            terminated=torch.tensor([[last and arrive_at_end]]),
+        )
         nxt["agents", "reward"] += 1.0
         nxt["agents", "cost"] += 0.25
         if collide_at == k:

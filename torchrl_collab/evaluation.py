@@ -64,18 +64,32 @@ class EvaluationResult:
         """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
         ``trials``, ``scene``, ``robot``, ``fell_rate`` (and ``reached_rate``: arrivals,
         collided or not)."""
-        keys = ("collision_rate", "arrival_rate", "straightness", "time_s", "reached_rate",
-                "fell_rate", "trials", "scene", "robot")
-        return {k: (None if isinstance(v, float) and math.isnan(v) else v)
-                for k, v in asdict(self).items() if k in keys}
+        keys = (
+            "collision_rate",
+            "arrival_rate",
+            "straightness",
+            "time_s",
+            "reached_rate",
+            "fell_rate",
+            "trials",
+            "scene",
+            "robot",
+        )
+        return {
+            k: (None if isinstance(v, float) and math.isnan(v) else v)
+            for k, v in asdict(self).items()
+            if k in keys
+        }
 
     def markdown(self, method: str = "") -> str:
         """One Table II row: ``| method | collision % | arrival % | straightness | time s |``,
         with a ``fell %`` column before the time on a legged team."""
         straight = "-" if math.isnan(self.straightness) else f"{self.straightness:.2f}"
         fell = "" if self.robot == "planar" else f" {self.fell_rate:.1f} |"
-        return (f"| {method} | {self.collision_rate:.1f} | {self.arrival_rate:.1f} | "
-                f"{straight} |{fell} {self.time_s:.1f} |")
+        return (
+            f"| {method} | {self.collision_rate:.1f} | {self.arrival_rate:.1f} | "
+            f"{straight} |{fell} {self.time_s:.1f} |"
+        )
 
     def header(self) -> str:
         """The markdown header and rule that :meth:`markdown` rows go under."""
@@ -131,8 +145,9 @@ def evaluate(
         start_payload = td["payload", "position"].clone()
         start_robots = td["agents", "position"].clone()
         layout = base.obstacle_layout
-        rollout = env.rollout(base.max_steps, policy, tensordict=td, auto_reset=False,
-                              break_when_any_done=False)
+        rollout = env.rollout(
+            base.max_steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
+        )
     nxt = rollout["next"]
     done = nxt["done"].squeeze(-1)  # [trials, steps]
     # the first episode of each trial ends at its first done (every trial ends by truncation)
@@ -155,14 +170,19 @@ def evaluate(
         return torch.cat([start[:, None], moved], 1)
 
     return EvaluationResult(
-        scene=base.scene.name, trials=trials,
+        scene=base.scene.name,
+        trials=trials,
         collision_rate=100.0 * collided.float().mean().item(),
         arrival_rate=100.0 * success.float().mean().item(),
         straightness=straightness[success].mean().item() if success.any() else float("nan"),
         time_s=time_s.mean().item(),
         reached_rate=100.0 * reached.float().mean().item(),
-        fell_rate=100.0 * fell.float().mean().item(), robot=robot,
-        collided=collided, arrived=success, trial_straightness=straightness, trial_time_s=time_s,
+        fell_rate=100.0 * fell.float().mean().item(),
+        robot=robot,
+        collided=collided,
+        arrived=success,
+        trial_straightness=straightness,
+        trial_time_s=time_s,
         payload_paths=paths(start_payload, nxt["payload", "position"]),
         robot_paths=paths(start_robots, nxt["agents", "position"]),
         obstacle_layout=layout,

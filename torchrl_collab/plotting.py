@@ -33,8 +33,9 @@ def _pyplot():
     return plt
 
 
-def plot_training_curves(curves: Mapping[str, Mapping[str, Sequence[float]]],
-                         path: str | Path, *, title: str = "") -> Path:
+def plot_training_curves(
+    curves: Mapping[str, Mapping[str, Sequence[float]]], path: str | Path, *, title: str = ""
+) -> Path:
     """Mean episode reward (left) and cost (right) against frames, one line per method.
 
     Args:
@@ -78,8 +79,13 @@ def _draw_obstacle(ax, obstacle: Obstacle, centre=None, **style) -> None:
     ax.add_patch(rect)
 
 
-def draw_scene(ax, scene: str | TransportScene, *, layout: torch.Tensor | None = None,
-               arrival_radius: float = 0.5) -> None:
+def draw_scene(
+    ax,
+    scene: str | TransportScene,
+    *,
+    layout: torch.Tensor | None = None,
+    arrival_radius: float = 0.5,
+) -> None:
     """Draw a scene's obstacles, start region and destination on ``ax`` (top-down, metres).
 
     ``layout`` (``[k, 2]``) places the movable obstacles (the forest's trees) of one env.
@@ -94,18 +100,42 @@ def draw_scene(ax, scene: str | TransportScene, *, layout: torch.Tensor | None =
         centre = None if layout is None else tuple(layout[k].tolist())
         _draw_obstacle(ax, obstacle, centre, **style)
     (sx, sy), (hx, hy) = scene.start.centre, scene.start.half_extent
-    ax.add_patch(patches.Rectangle((sx - hx, sy - hy), 2 * hx, 2 * hy, fill=False,
-                                   linestyle="--", edgecolor="tab:blue", label="start region"))
-    ax.add_patch(patches.Circle(scene.destination, arrival_radius, fill=False,
-                                edgecolor="tab:green", linewidth=1.5, label="destination"))
+    ax.add_patch(
+        patches.Rectangle(
+            (sx - hx, sy - hy),
+            2 * hx,
+            2 * hy,
+            fill=False,
+            linestyle="--",
+            edgecolor="tab:blue",
+            label="start region",
+        )
+    )
+    ax.add_patch(
+        patches.Circle(
+            scene.destination,
+            arrival_radius,
+            fill=False,
+            edgecolor="tab:green",
+            linewidth=1.5,
+            label="destination",
+        )
+    )
     x0, x1, y0, y1 = scene.bounds
     ax.set_xlim(x0 - 0.3, x1 + 0.3)
     ax.set_ylim(y0 - 0.3, y1 + 0.3)
     ax.set_aspect("equal")
 
 
-def plot_trajectories(result, path: str | Path, *, scene: str | TransportScene | None = None,
-                      max_trials: int = 6, arrival_radius: float = 0.5, title: str = "") -> Path:
+def plot_trajectories(
+    result,
+    path: str | Path,
+    *,
+    scene: str | TransportScene | None = None,
+    max_trials: int = 6,
+    arrival_radius: float = 0.5,
+    title: str = "",
+) -> Path:
     """Payload paths (red: success, black: collided or late) of the first ``max_trials``
     trials of an :class:`~torchrl_collab.evaluation.EvaluationResult`, and the robots'
     start and end positions, over the scene.
@@ -121,27 +151,43 @@ def plot_trajectories(result, path: str | Path, *, scene: str | TransportScene |
     rows = math.ceil(panels / cols)
     x0, x1, y0, y1 = scene.bounds
     width = 4.5 * cols
-    fig, axes = plt.subplots(rows, cols, figsize=(width, width / cols * (y1 - y0) / (x1 - x0)
-                                                  * rows + 0.8), squeeze=False)
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(width, width / cols * (y1 - y0) / (x1 - x0) * rows + 0.8),
+        squeeze=False,
+    )
     for p, ax in enumerate(axes.flat):
         if p >= panels:
             ax.axis("off")
             continue
         layout = result.obstacle_layout[p] if per_trial else None
         draw_scene(ax, scene, layout=layout, arrival_radius=arrival_radius)
-        for t in ([p] if per_trial else range(k)):
+        for t in [p] if per_trial else range(k):
             ok = bool(result.arrived[t])
             payload = result.payload_paths[t]
-            ax.plot(payload[:, 0], payload[:, 1], color="tab:red" if ok else "black",
-                    linewidth=1.5, alpha=0.9)
+            ax.plot(
+                payload[:, 0],
+                payload[:, 1],
+                color="tab:red" if ok else "black",
+                linewidth=1.5,
+                alpha=0.9,
+            )
             robots = result.robot_paths[t]
             for end, marker in ((0, "o"), (-1, "s")):
-                ax.plot(robots[end, :, 0], robots[end, :, 1], color="tab:blue", linewidth=0.8,
-                        marker=marker, markersize=3)
+                ax.plot(
+                    robots[end, :, 0],
+                    robots[end, :, 1],
+                    color="tab:blue",
+                    linewidth=0.8,
+                    marker=marker,
+                    markersize=3,
+                )
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle(title or f"{scene.name}: payload paths (red: success, black: failure)",
-                 fontsize=10)
+    fig.suptitle(
+        title or f"{scene.name}: payload paths (red: success, black: failure)", fontsize=10
+    )
     fig.tight_layout()
     return _save(fig, path)
 
@@ -162,8 +208,9 @@ def plot_allocation(history: Mapping[str, Sequence], path: str | Path, *, title:
     fig, axes = plt.subplots(1, n_axes, figsize=(5 * n_axes, 3.6), squeeze=False)
     for i in range(shares.shape[-1]):
         axes[0, 0].plot(frames, shares[:, i], label=f"agent {i}")
-    axes[0, 0].set(xlabel="frames", ylabel="share of the budget d", title="budget shares",
-                   ylim=(-0.02, 1.02))
+    axes[0, 0].set(
+        xlabel="frames", ylabel="share of the budget d", title="budget shares", ylim=(-0.02, 1.02)
+    )
     if n_axes == 2:
         lam = torch.as_tensor(lambdas, dtype=torch.float64)
         for i in range(lam.shape[-1]):

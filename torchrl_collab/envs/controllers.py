@@ -68,8 +68,9 @@ class TrackingLag:
 
     def __post_init__(self):
         if len(self.time_constants) != 3 or not all(t > 0 for t in self.time_constants):
-            raise ValueError(f"TrackingLag.time_constants must be 3 numbers > 0, "
-                             f"got {self.time_constants}")
+            raise ValueError(
+                f"TrackingLag.time_constants must be 3 numbers > 0, got {self.time_constants}"
+            )
         if len(self.noise_std) != 3 or not all(s >= 0 for s in self.noise_std):
             raise ValueError(f"TrackingLag.noise_std must be 3 numbers >= 0, got {self.noise_std}")
         if not 0 <= self.randomize < 1:
@@ -82,8 +83,9 @@ class TrackingLag:
 
 
 #: The Go2 trot seen from a high-level policy (``benchmarks/legged_tracking.py --fit-planar``).
-LEGGED_TRACKING = TrackingLag(time_constants=(0.19, 0.08, 0.02), noise_std=(0.01, 0.01, 0.01),
-                              randomize=0.3)
+LEGGED_TRACKING = TrackingLag(
+    time_constants=(0.19, 0.08, 0.02), noise_std=(0.01, 0.01, 0.01), randomize=0.3
+)
 
 
 class PlanarVelocityController(LowLevelController):
@@ -103,11 +105,22 @@ class PlanarVelocityController(LowLevelController):
         control_dt: the env's control step, s (the lag's ``dt``).
     """
 
-    def __init__(self, *, linear_gain: float = 300.0, yaw_gain: float = 15.0,
-                 max_force: float = 150.0, max_torque: float = 30.0,
-                 lag: TrackingLag | None = None, control_dt: float = 0.175):
-        for name, value in (("linear_gain", linear_gain), ("yaw_gain", yaw_gain),
-                            ("max_force", max_force), ("max_torque", max_torque)):
+    def __init__(
+        self,
+        *,
+        linear_gain: float = 300.0,
+        yaw_gain: float = 15.0,
+        max_force: float = 150.0,
+        max_torque: float = 30.0,
+        lag: TrackingLag | None = None,
+        control_dt: float = 0.175,
+    ):
+        for name, value in (
+            ("linear_gain", linear_gain),
+            ("yaw_gain", yaw_gain),
+            ("max_force", max_force),
+            ("max_torque", max_torque),
+        ):
             if not value > 0:
                 raise ValueError(f"PlanarVelocityController: {name} must be > 0, got {value}")
         self.linear_gain, self.yaw_gain = linear_gain, yaw_gain
@@ -124,22 +137,33 @@ class PlanarVelocityController(LowLevelController):
             ("vy", [0, 1, 0, 0, 0, 0], self.linear_gain, self.max_force),
             ("yaw_rate", [0, 0, 0, 0, 0, 1], self.yaw_gain, self.max_torque),
         ):
-            root.actuator.add("velocity", name=f"{prefix}_{axis}", site=site, gear=gear, kv=gain,
-                              forcelimited=True, forcerange=[-limit, limit])
+            root.actuator.add(
+                "velocity",
+                name=f"{prefix}_{axis}",
+                site=site,
+                gear=gear,
+                kv=gain,
+                forcelimited=True,
+                forcerange=[-limit, limit],
+            )
 
     def bind(self, batch, model, n_robots: int) -> None:
-        ids = [model.actuator(f"robot{i}_{axis}").id
-               for i in range(n_robots) for axis in ("vx", "vy", "yaw_rate")]
+        ids = [
+            model.actuator(f"robot{i}_{axis}").id
+            for i in range(n_robots)
+            for axis in ("vx", "vy", "yaw_rate")
+        ]
         if ids != list(range(ids[0], ids[0] + 3 * n_robots)):
             raise RuntimeError("PlanarVelocityController expects its actuators to be contiguous")
         ctrl = batch.bind("ctrl")
-        self._ctrl = torch.from_numpy(ctrl[:, ids[0]: ids[0] + 3 * n_robots])
+        self._ctrl = torch.from_numpy(ctrl[:, ids[0] : ids[0] + 3 * n_robots])
         self._shape = (ctrl.shape[0], n_robots, 3)
         if self.lag is not None:
             self._generator = torch.Generator().manual_seed(self.lag.seed)
             self._lagged = torch.zeros(self._shape)
-            self._alpha = self.lag.alphas(torch.ones(1), dt=self.control_dt).expand(
-                self._shape).clone()
+            self._alpha = (
+                self.lag.alphas(torch.ones(1), dt=self.control_dt).expand(self._shape).clone()
+            )
             self._noise = torch.tensor(self.lag.noise_std)
 
     def reset(self, ids: torch.Tensor) -> None:
@@ -147,8 +171,7 @@ class PlanarVelocityController(LowLevelController):
             return
         self._lagged[ids] = 0.0
         r = self.lag.randomize
-        scale = 1 + r * (2 * torch.rand(len(ids), self._shape[1], 3, generator=self._generator)
-                         - 1)
+        scale = 1 + r * (2 * torch.rand(len(ids), self._shape[1], 3, generator=self._generator) - 1)
         self._alpha[ids] = self.lag.alphas(scale, dt=self.control_dt)
 
     def apply(self, commands: torch.Tensor) -> None:
@@ -158,4 +181,3 @@ class PlanarVelocityController(LowLevelController):
             commands = self._lagged
         # One copy into MuJoCo's live control rows (float32 -> float64).
         self._ctrl.copy_(commands.reshape(self._shape[0], -1))
-

@@ -16,8 +16,12 @@ from torchrl_collab.envs.transforms import (
 from torchrl_collab.envs.transport import TransportEnv
 
 #: The paper's weights (Section V-B): w_f, w_d, w_m, w_c.
-PAPER_WEIGHTS = {"move_forward": 1.0, "destination": 10.0, "opposing_command": 1.0,
-                 "collision": 5.0}
+PAPER_WEIGHTS = {
+    "move_forward": 1.0,
+    "destination": 10.0,
+    "opposing_command": 1.0,
+    "collision": 5.0,
+}
 
 
 def make_env(
@@ -58,14 +62,18 @@ def make_env(
     """
     unknown = set(weights or {}) - set(PAPER_WEIGHTS)
     if unknown:
-        raise ValueError(f"weights: unknown terms {sorted(unknown)}; "
-                         f"allowed: {sorted(PAPER_WEIGHTS)}")
+        raise ValueError(
+            f"weights: unknown terms {sorted(unknown)}; allowed: {sorted(PAPER_WEIGHTS)}"
+        )
     w = {**PAPER_WEIGHTS, **(weights or {})}
     base = TransportEnv(scene, num_envs=num_envs, seed=seed, **env_kwargs)
     transforms = [
         MoveForwardReward(w["move_forward"]),
-        DestinationReward(w["destination"], base.arrival_radius,
-                          hold_steps=base.max_steps if hold_destination else None),
+        DestinationReward(
+            w["destination"],
+            base.arrival_radius,
+            hold_steps=base.max_steps if hold_destination else None,
+        ),
         OpposingCommandCost(w["opposing_command"]),
         CollisionCost(w["collision"]),
     ]

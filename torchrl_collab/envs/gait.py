@@ -60,8 +60,9 @@ class JointPDController(LowLevelController):
             if not value > 0:
                 raise ValueError(f"{type(self).__name__}: {name} must be > 0, got {value}")
         if isinstance(decimation, bool) or not isinstance(decimation, int) or decimation < 1:
-            raise ValueError(f"{type(self).__name__}: decimation must be an integer >= 1, "
-                             f"got {decimation!r}")
+            raise ValueError(
+                f"{type(self).__name__}: decimation must be an integer >= 1, got {decimation!r}"
+            )
         self.spec, self.kp, self.kd, self.decimation = spec, kp, kd, decimation
         self._ticks_done = 0  # substeps since the last tick
 
@@ -69,26 +70,37 @@ class JointPDController(LowLevelController):
     def add_actuators(self, root, body, *, prefix: str, robot) -> None:
         limits, ranges = self.spec.torque_limits(), self.spec.joint_ranges()
         for j, name in enumerate(joint_names(prefix)):
-            root.actuator.add("position", name=name, joint=name, kp=self.kp, kv=self.kd,
-                              forcelimited=True, forcerange=[-limits[j].item(), limits[j].item()],
-                              ctrllimited=True, ctrlrange=ranges[j].tolist())
+            root.actuator.add(
+                "position",
+                name=name,
+                joint=name,
+                kp=self.kp,
+                kv=self.kd,
+                forcelimited=True,
+                forcerange=[-limits[j].item(), limits[j].item()],
+                ctrllimited=True,
+                ctrlrange=ranges[j].tolist(),
+            )
 
     def bind(self, batch, model, n_robots: int) -> None:
-        ids = [model.actuator(name).id for i in range(n_robots)
-               for name in joint_names(f"robot{i}")]
+        ids = [
+            model.actuator(name).id for i in range(n_robots) for name in joint_names(f"robot{i}")
+        ]
         if ids != list(range(ids[0], ids[0] + 12 * n_robots)):
             raise RuntimeError(f"{type(self).__name__} expects its actuators to be contiguous")
         B = batch.nsim
         self.num_envs, self.n_robots = B, n_robots
         self.timestep = float(model.opt.timestep)
         self.tick_dt = self.decimation * self.timestep
-        self._ctrl = torch.from_numpy(batch.bind("ctrl"))[:, ids[0]: ids[0] + 12 * n_robots]
+        self._ctrl = torch.from_numpy(batch.bind("ctrl"))[:, ids[0] : ids[0] + 12 * n_robots]
         self._qpos = torch.from_numpy(batch.bind("qpos"))
         self._qvel = torch.from_numpy(batch.bind("qvel"))
-        root_q = torch.tensor([int(model.joint(f"robot{i}_root").qposadr[0])
-                               for i in range(n_robots)])
-        root_v = torch.tensor([int(model.joint(f"robot{i}_root").dofadr[0])
-                               for i in range(n_robots)])
+        root_q = torch.tensor(
+            [int(model.joint(f"robot{i}_root").qposadr[0]) for i in range(n_robots)]
+        )
+        root_v = torch.tensor(
+            [int(model.joint(f"robot{i}_root").dofadr[0]) for i in range(n_robots)]
+        )
         self._z_q = root_q + 2
         self._quat_q = (root_q[:, None] + 3 + torch.arange(4)).reshape(-1)
         self._lin_v = (root_v[:, None] + torch.arange(3)).reshape(-1)
@@ -135,9 +147,13 @@ class JointPDController(LowLevelController):
         A simulation that raises in a chunk is reported once, at the end, in one
         :class:`mujoco.batch.SimulationError`, after the others finished every chunk.
         """
-        out = out if out is not None else {
-            key: np.zeros((self.num_envs, nstep, *_record_shape(batch, key)))
-            for key in record}
+        out = (
+            out
+            if out is not None
+            else {
+                key: np.zeros((self.num_envs, nstep, *_record_shape(batch, key))) for key in record
+            }
+        )
         failed: list[np.ndarray] = []
         message = ""
         done = 0
@@ -152,7 +168,7 @@ class JointPDController(LowLevelController):
                 failed.append(np.asarray(err.ids))
                 message = message or str(err)
             for key in record:
-                out[key][:, done: done + k] = chunk[key]
+                out[key][:, done : done + k] = chunk[key]
             done += k
             self._ticks_done = (self._ticks_done + k) % self.decimation
         if failed:
@@ -162,8 +178,9 @@ class JointPDController(LowLevelController):
     def _chunk(self, batch, k: int, record: tuple[str, ...]) -> dict[str, np.ndarray]:
         buffers = self._chunks.get(k)
         if buffers is None or set(buffers) != set(record):
-            buffers = {key: np.zeros((self.num_envs, k, *_record_shape(batch, key)))
-                       for key in record}
+            buffers = {
+                key: np.zeros((self.num_envs, k, *_record_shape(batch, key))) for key in record
+            }
             self._chunks[k] = buffers
         return buffers
 
@@ -210,18 +227,33 @@ class Go2GaitController(JointPDController):
         ('Go2GaitController', 35)
     """
 
-    def __init__(self, *, spec: Go2Spec = GO2, period: float = 0.175, duty: float = 0.5,
-                 swing_height: float = 0.06, height: float = TRUNK_HEIGHT,
-                 feedback: float = 0.08, max_stride: float = 0.16,
-                 calibration_gain: tuple[float, float, float] = (0.9, 0.83, 1.0),
-                 calibration_offset: tuple[float, float, float] = (-0.23, 0.0, 0.0),
-                 integral: float = 0.25, max_correction: float = 0.3,
-                 height_integral: float = 2.0,
-                 heading_gain: float = 1.0, kp: float = 120.0,
-                 kd: float = 3.0, decimation: int = 2):
+    def __init__(
+        self,
+        *,
+        spec: Go2Spec = GO2,
+        period: float = 0.175,
+        duty: float = 0.5,
+        swing_height: float = 0.06,
+        height: float = TRUNK_HEIGHT,
+        feedback: float = 0.08,
+        max_stride: float = 0.16,
+        calibration_gain: tuple[float, float, float] = (0.9, 0.83, 1.0),
+        calibration_offset: tuple[float, float, float] = (-0.23, 0.0, 0.0),
+        integral: float = 0.25,
+        max_correction: float = 0.3,
+        height_integral: float = 2.0,
+        heading_gain: float = 1.0,
+        kp: float = 120.0,
+        kd: float = 3.0,
+        decimation: int = 2,
+    ):
         super().__init__(spec=spec, kp=kp, kd=kd, decimation=decimation)
-        for name, value in (("period", period), ("swing_height", swing_height),
-                            ("height", height), ("max_stride", max_stride)):
+        for name, value in (
+            ("period", period),
+            ("swing_height", swing_height),
+            ("height", height),
+            ("max_stride", max_stride),
+        ):
             if not value > 0:
                 raise ValueError(f"Go2GaitController: {name} must be > 0, got {value}")
         if not 0 < duty < 1:
@@ -230,17 +262,22 @@ class Go2GaitController(JointPDController):
             raise ValueError(f"Go2GaitController: feedback must be >= 0, got {feedback}")
         self.period, self.duty, self.swing_height = period, duty, swing_height
         self.height, self.feedback, self.max_stride = height, feedback, max_stride
-        for name, value in (("integral", integral), ("max_correction", max_correction),
-                            ("height_integral", height_integral)):
+        for name, value in (
+            ("integral", integral),
+            ("max_correction", max_correction),
+            ("height_integral", height_integral),
+        ):
             if not value >= 0:
                 raise ValueError(f"Go2GaitController: {name} must be >= 0, got {value}")
         self.integral, self.max_correction = integral, max_correction
         gain = torch.as_tensor(calibration_gain, dtype=torch.float32)
         offset = torch.as_tensor(calibration_offset, dtype=torch.float32)
         if gain.shape != (3,) or offset.shape != (3,) or not bool((gain > 0).all()):
-            raise ValueError("Go2GaitController: calibration_gain must be 3 numbers > 0 and "
-                             f"calibration_offset 3 numbers, got {calibration_gain} and "
-                             f"{calibration_offset}")
+            raise ValueError(
+                "Go2GaitController: calibration_gain must be 3 numbers > 0 and "
+                f"calibration_offset 3 numbers, got {calibration_gain} and "
+                f"{calibration_offset}"
+            )
         self.calibration_gain, self.calibration_offset = gain, offset
         self.height_integral = height_integral
         if not heading_gain >= 0:
@@ -251,8 +288,7 @@ class Go2GaitController(JointPDController):
         sides = spec.sides()
         self._hips = hips  # [4, 3] trunk frame
         self._sides = sides
-        self._hip_footholds = torch.stack([hips[:, 0], hips[:, 1] + sides * spec.thigh_offset],
-                                          -1)
+        self._hip_footholds = torch.stack([hips[:, 0], hips[:, 1] + sides * spec.thigh_offset], -1)
         # at bind: the footholds (shifted under the centre of mass) and, for a unit yaw
         # rate, the velocity omega x r of each: (-r_y, r_x)
         self._nominal = self._turn = None
@@ -266,17 +302,18 @@ class Go2GaitController(JointPDController):
         # Centre the footholds under the robot's own centre of mass (the thighs hang
         # behind the hips, so it sits behind the trunk centre): a trot about any other
         # point tips the trunk the same way every step and walks it off.
-        self._nominal = self._hip_footholds + torch.tensor([_com_offset(model, self.stance()[0]),
-                                                            0.0])
+        self._nominal = self._hip_footholds + torch.tensor(
+            [_com_offset(model, self.stance()[0]), 0.0]
+        )
         self._turn = torch.stack([-self._nominal[:, 1], self._nominal[:, 0]], -1)
         self._phase = torch.zeros(B, n_robots)
         self._anchor = self._nominal.expand(B, n_robots, 4, 2).clone()
         self._target = self._anchor.clone()
         self._was_stance = torch.ones(B, n_robots, 4, dtype=torch.bool)
-        self._velocity = torch.zeros(B, n_robots, 3)    # low-passed (vx, vy, yaw rate)
+        self._velocity = torch.zeros(B, n_robots, 3)  # low-passed (vx, vy, yaw rate)
         self._correction = torch.zeros(B, n_robots, 3)  # integral of the tracking error
-        self._lift = torch.zeros(B, n_robots)           # integral of the height error
-        self._heading = torch.zeros(B, n_robots)        # reference heading (integrated command)
+        self._lift = torch.zeros(B, n_robots)  # integral of the height error
+        self._heading = torch.zeros(B, n_robots)  # reference heading (integrated command)
         self._heading_set = torch.zeros(B, n_robots, dtype=torch.bool)
         super().bind(batch, model, n_robots)
 
@@ -299,21 +336,23 @@ class Go2GaitController(JointPDController):
         measured = torch.cat([v_body[..., :2], omega[..., 2:]], -1)
         smooth = min(1.0, self.tick_dt / self.period)
         self._velocity += smooth * (measured - self._velocity)
-        self._correction = (self._correction + self.integral * self.tick_dt
-                            * (self._command - self._velocity)).clamp(
-            -self.max_correction, self.max_correction)
-        self._lift = (self._lift + self.height_integral * self.tick_dt
-                      * (self.height - height)).clamp(0.0, 0.08)
+        self._correction = (
+            self._correction + self.integral * self.tick_dt * (self._command - self._velocity)
+        ).clamp(-self.max_correction, self.max_correction)
+        self._lift = (
+            self._lift + self.height_integral * self.tick_dt * (self.height - height)
+        ).clamp(0.0, 0.08)
         # open loop this trot achieves gain * command + offset (see calibration_gain):
         # execute the command that achieves the requested one, plus the integral's residual
-        cmd = (self._command - self.calibration_offset) / self.calibration_gain \
-            + self._correction
+        cmd = (self._command - self.calibration_offset) / self.calibration_gain + self._correction
         # Heading servo: the reference heading integrates the commanded yaw rate; stance
         # feet turn by -heading_gain * error about the trunk centre, so the trunk turns
         # towards the reference within a step (the trot's yaw wobble is corrected at
         # once rather than averaged out by the integral above).
-        yaw = torch.atan2(2 * (quat[..., 0] * quat[..., 3] + quat[..., 1] * quat[..., 2]),
-                          1 - 2 * (quat[..., 2] ** 2 + quat[..., 3] ** 2))
+        yaw = torch.atan2(
+            2 * (quat[..., 0] * quat[..., 3] + quat[..., 1] * quat[..., 2]),
+            1 - 2 * (quat[..., 2] ** 2 + quat[..., 3] ** 2),
+        )
         self._heading = torch.where(self._heading_set, self._heading, yaw)
         self._heading_set.fill_(True)
         self._heading = self._heading + self._command[..., 2] * self.tick_dt

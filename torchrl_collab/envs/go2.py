@@ -72,8 +72,9 @@ class Go2Spec:
     @property
     def mass(self) -> float:
         """Total mass, kg."""
-        return self.trunk_mass + 4 * (self.hip_mass + self.thigh_mass + self.calf_mass
-                                      + self.foot_mass)
+        return self.trunk_mass + 4 * (
+            self.hip_mass + self.thigh_mass + self.calf_mass + self.foot_mass
+        )
 
     def hip_positions(self) -> torch.Tensor:
         """Hip joint positions in the trunk frame, ``[4, 3]`` (FL, FR, RL, RR)."""
@@ -146,8 +147,16 @@ def leg_ik(foot: torch.Tensor, *, side: torch.Tensor, spec: Go2Spec = GO2) -> to
     return torch.stack([q1, q2, q3], -1)
 
 
-def add_go2(body, *, prefix: str, spec: Go2Spec = GO2, team_bit: int, obstacle_bit: int,
-            floor_bit: int, rgba=(0.2, 0.4, 0.8, 1)) -> None:
+def add_go2(
+    body,
+    *,
+    prefix: str,
+    spec: Go2Spec = GO2,
+    team_bit: int,
+    obstacle_bit: int,
+    floor_bit: int,
+    rgba=(0.2, 0.4, 0.8, 1),
+) -> None:
     """Add a Go2's trunk geom and legs to ``body`` (a PyMJCF body with a free joint).
 
     Collision bits: every part collides with obstacles, and only the feet with the
@@ -156,10 +165,17 @@ def add_go2(body, *, prefix: str, spec: Go2Spec = GO2, team_bit: int, obstacle_b
     the actuators are the controller's (it adds them through ``add_actuators``).
     """
     lx, ly, lz = (s / 2 for s in spec.trunk_size)
-    body.add("inertial", pos=[0, 0, 0], mass=spec.trunk_mass,
-             diaginertia=list(spec.trunk_inertia))
-    body.add("geom", name=f"{prefix}_trunk", type="box", size=[lx, ly, lz], mass=0,
-             contype=team_bit, conaffinity=obstacle_bit, rgba=list(rgba))
+    body.add("inertial", pos=[0, 0, 0], mass=spec.trunk_mass, diaginertia=list(spec.trunk_inertia))
+    body.add(
+        "geom",
+        name=f"{prefix}_trunk",
+        type="box",
+        size=[lx, ly, lz],
+        mass=0,
+        contype=team_bit,
+        conaffinity=obstacle_bit,
+        rgba=list(rgba),
+    )
     hips, sides, ranges = spec.hip_positions(), spec.sides(), spec.joint_ranges()
     leg_collide = dict(contype=team_bit, conaffinity=obstacle_bit)
     ground_collide = dict(contype=team_bit, conaffinity=obstacle_bit | floor_bit)
@@ -167,27 +183,80 @@ def add_go2(body, *, prefix: str, spec: Go2Spec = GO2, team_bit: int, obstacle_b
         name = f"{prefix}_{leg}"
         hip = body.add("body", name=f"{name}_hip", pos=hips[k].tolist())
         hip.add("inertial", pos=[0, 0, 0], mass=spec.hip_mass, diaginertia=[4e-4, 6e-4, 4e-4])
-        hip.add("joint", name=f"{name}_hip", type="hinge", axis=[1, 0, 0],
-                range=ranges[3 * k].tolist(), armature=0.01, damping=0.1)
-        thigh = hip.add("body", name=f"{name}_thigh",
-                        pos=[0, float(sides[k]) * spec.thigh_offset, 0])
-        thigh.add("inertial", pos=[0, 0, -spec.thigh_length / 4], mass=spec.thigh_mass,
-                  diaginertia=[5.5e-3, 5.5e-3, 1.2e-3])
-        thigh.add("joint", name=f"{name}_thigh", type="hinge", axis=[0, 1, 0],
-                  range=ranges[3 * k + 1].tolist(), armature=0.01, damping=0.1)
-        thigh.add("geom", name=f"{name}_thigh", type="capsule", size=[0.022], mass=0,
-                  fromto=[0, 0, 0, 0, 0, -spec.thigh_length], rgba=list(rgba), **leg_collide)
+        hip.add(
+            "joint",
+            name=f"{name}_hip",
+            type="hinge",
+            axis=[1, 0, 0],
+            range=ranges[3 * k].tolist(),
+            armature=0.01,
+            damping=0.1,
+        )
+        thigh = hip.add(
+            "body", name=f"{name}_thigh", pos=[0, float(sides[k]) * spec.thigh_offset, 0]
+        )
+        thigh.add(
+            "inertial",
+            pos=[0, 0, -spec.thigh_length / 4],
+            mass=spec.thigh_mass,
+            diaginertia=[5.5e-3, 5.5e-3, 1.2e-3],
+        )
+        thigh.add(
+            "joint",
+            name=f"{name}_thigh",
+            type="hinge",
+            axis=[0, 1, 0],
+            range=ranges[3 * k + 1].tolist(),
+            armature=0.01,
+            damping=0.1,
+        )
+        thigh.add(
+            "geom",
+            name=f"{name}_thigh",
+            type="capsule",
+            size=[0.022],
+            mass=0,
+            fromto=[0, 0, 0, 0, 0, -spec.thigh_length],
+            rgba=list(rgba),
+            **leg_collide,
+        )
         calf = thigh.add("body", name=f"{name}_calf", pos=[0, 0, -spec.thigh_length])
-        calf.add("inertial", pos=[0, 0, -spec.calf_length / 2],
-                 mass=spec.calf_mass + spec.foot_mass, diaginertia=[1.5e-3, 1.5e-3, 5e-5])
-        calf.add("joint", name=f"{name}_calf", type="hinge", axis=[0, 1, 0],
-                 range=ranges[3 * k + 2].tolist(), armature=0.02, damping=0.1)
-        calf.add("geom", name=f"{name}_calf", type="capsule", size=[0.013], mass=0,
-                 fromto=[0, 0, -0.02, 0, 0, -spec.calf_length + spec.foot_radius + 0.01],
-                 rgba=[0.3, 0.3, 0.3, 1], **leg_collide)
-        calf.add("geom", name=f"{name}_foot", type="sphere", size=[spec.foot_radius], mass=0,
-                 pos=[0, 0, -spec.calf_length], friction=[0.9, 0.02, 0.01],
-                 rgba=[0.1, 0.1, 0.1, 1], **ground_collide)
+        calf.add(
+            "inertial",
+            pos=[0, 0, -spec.calf_length / 2],
+            mass=spec.calf_mass + spec.foot_mass,
+            diaginertia=[1.5e-3, 1.5e-3, 5e-5],
+        )
+        calf.add(
+            "joint",
+            name=f"{name}_calf",
+            type="hinge",
+            axis=[0, 1, 0],
+            range=ranges[3 * k + 2].tolist(),
+            armature=0.02,
+            damping=0.1,
+        )
+        calf.add(
+            "geom",
+            name=f"{name}_calf",
+            type="capsule",
+            size=[0.013],
+            mass=0,
+            fromto=[0, 0, -0.02, 0, 0, -spec.calf_length + spec.foot_radius + 0.01],
+            rgba=[0.3, 0.3, 0.3, 1],
+            **leg_collide,
+        )
+        calf.add(
+            "geom",
+            name=f"{name}_foot",
+            type="sphere",
+            size=[spec.foot_radius],
+            mass=0,
+            pos=[0, 0, -spec.calf_length],
+            friction=[0.9, 0.02, 0.01],
+            rgba=[0.1, 0.1, 0.1, 1],
+            **ground_collide,
+        )
         calf.add("site", name=f"{name}_foot", pos=[0, 0, -spec.calf_length], size=[0.01])
 
 

@@ -94,17 +94,24 @@ def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product of ``(w, x, y, z)`` quaternions."""
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
-                        aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx,
-                        aw * bz + ax * by - ay * bx + az * bw], -1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
 
 
 def stance_pose(spec: Go2Spec = GO2, height: float = TRUNK_HEIGHT) -> torch.Tensor:
     """Joint angles ``[12]`` of the standing stance: every foot under its thigh at ``height``."""
     sides = spec.sides()
-    feet = torch.stack([torch.zeros(4), sides * spec.thigh_offset,
-                        torch.full((4,), -(height - spec.foot_radius))], -1)
+    feet = torch.stack(
+        [torch.zeros(4), sides * spec.thigh_offset, torch.full((4,), -(height - spec.foot_radius))],
+        -1,
+    )
     return leg_ik(feet, side=sides, spec=spec).reshape(12)
 
 
@@ -129,61 +136,116 @@ class LeggedTeamModel:
     # ------------------------------------------------------------------ model
     def build(self, root, controller) -> None:
         ground = root.worldbody.add("body", name="ground")
-        ground.add("geom", name="ground", type="plane", size=[0, 0, 0.05],
-                   contype=FLOOR_BIT, conaffinity=TEAM_BIT, friction=[0.9, 0.02, 0.01],
-                   rgba=[0.92, 0.92, 0.92, 1])
+        ground.add(
+            "geom",
+            name="ground",
+            type="plane",
+            size=[0, 0, 0.05],
+            contype=FLOOR_BIT,
+            conaffinity=TEAM_BIT,
+            friction=[0.9, 0.02, 0.01],
+            rgba=[0.92, 0.92, 0.92, 1],
+        )
         team, robot = self.team, self.team.robot
         anchors = team.anchors()
         for i, (ax, ay) in enumerate(anchors):
-            body = root.worldbody.add("body", name=f"robot{i}",
-                                      pos=[float(ax), float(ay), TRUNK_HEIGHT])
+            body = root.worldbody.add(
+                "body", name=f"robot{i}", pos=[float(ax), float(ay), TRUNK_HEIGHT]
+            )
             body.add("freejoint", name=f"robot{i}_root")
-            add_go2(body, prefix=f"robot{i}", spec=self.spec, team_bit=TEAM_BIT,
-                    obstacle_bit=OBSTACLE_BIT, floor_bit=FLOOR_BIT)
+            add_go2(
+                body,
+                prefix=f"robot{i}",
+                spec=self.spec,
+                team_bit=TEAM_BIT,
+                obstacle_bit=OBSTACLE_BIT,
+                floor_bit=FLOOR_BIT,
+            )
             body.add("site", name=f"robot{i}_centre", size=[0.02])
             # Four collision points over the footprint's quadrants, floor to above the platform.
             top = PLATFORM_OFFSET + 0.05
             half_z = (TRUNK_HEIGHT + top) / 2
             quarter = [robot.length / 4 + 0.03, robot.width / 4 + 0.03, half_z]
             for q, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, -1), (-1, 1))):
-                body.add("site", name=f"robot{i}_point{q}", type="box", size=quarter,
-                         pos=[sx * robot.length / 4, sy * robot.width / 4, top - half_z],
-                         rgba=[1, 0, 0, 0.1])
+                body.add(
+                    "site",
+                    name=f"robot{i}_point{q}",
+                    type="box",
+                    size=quarter,
+                    pos=[sx * robot.length / 4, sy * robot.width / 4, top - half_z],
+                    rgba=[1, 0, 0, 0.1],
+                )
             platform = body.add("body", name=f"robot{i}_platform", pos=[0, 0, PLATFORM_OFFSET])
-            platform.add("joint", name=f"robot{i}_platform", type="hinge", axis=[0, 0, 1],
-                         damping=0.2)
-            platform.add("geom", name=f"robot{i}_platform", type="cylinder", size=[0.06, 0.02],
-                         mass=0.3, contype=TEAM_BIT, conaffinity=OBSTACLE_BIT,
-                         rgba=[0.4, 0.4, 0.4, 1])
+            platform.add(
+                "joint", name=f"robot{i}_platform", type="hinge", axis=[0, 0, 1], damping=0.2
+            )
+            platform.add(
+                "geom",
+                name=f"robot{i}_platform",
+                type="cylinder",
+                size=[0.06, 0.02],
+                mass=0.3,
+                contype=TEAM_BIT,
+                conaffinity=OBSTACLE_BIT,
+                rgba=[0.4, 0.4, 0.4, 1],
+            )
             controller.add_actuators(root, body, prefix=f"robot{i}", robot=robot)
             if i == 0:
                 first_platform = platform
 
         # The payload frame sits at the rod's centre; on the first platform it is offset
         # by -anchor0 (its reference pose has every yaw at zero).
-        self._payload_offset = (-float(anchors[0][0]), -float(anchors[0][1]),
-                                ROD_OFFSET - PLATFORM_OFFSET)
+        self._payload_offset = (
+            -float(anchors[0][0]),
+            -float(anchors[0][1]),
+            ROD_OFFSET - PLATFORM_OFFSET,
+        )
         payload = first_platform.add("body", name="payload", pos=list(self._payload_offset))
         segments = _payload_segments(anchors)
         rod_mass = team.payload_mass / max(len(segments), 1)
         for k, (a, b) in enumerate(segments):
-            payload.add("geom", name=f"payload_rod{k}", type="capsule",
-                        size=[team.payload_radius], fromto=[a[0], a[1], 0, b[0], b[1], 0],
-                        mass=rod_mass, contype=TEAM_BIT, conaffinity=OBSTACLE_BIT,
-                        rgba=[0.85, 0.6, 0.1, 1])
+            payload.add(
+                "geom",
+                name=f"payload_rod{k}",
+                type="capsule",
+                size=[team.payload_radius],
+                fromto=[a[0], a[1], 0, b[0], b[1], 0],
+                mass=rod_mass,
+                contype=TEAM_BIT,
+                conaffinity=OBSTACLE_BIT,
+                rgba=[0.85, 0.6, 0.1, 1],
+            )
             centre, length = (a + b) / 2, float(math.dist(a, b))
             yaw = math.atan2(b[1] - a[1], b[0] - a[0])
             pad = team.payload_radius + 0.02
-            payload.add("site", name=f"payload_point{k}", type="box",
-                        size=[length / 2 + pad, pad, pad], pos=[centre[0], centre[1], 0],
-                        euler=[0, 0, yaw], rgba=[1, 0, 0, 0.1])
+            payload.add(
+                "site",
+                name=f"payload_point{k}",
+                type="box",
+                size=[length / 2 + pad, pad, pad],
+                pos=[centre[0], centre[1], 0],
+                euler=[0, 0, yaw],
+                rgba=[1, 0, 0, 0.1],
+            )
         if not segments:
-            payload.add("geom", name="payload_rod0", type="sphere", size=[team.payload_radius],
-                        mass=team.payload_mass, contype=0, conaffinity=0)
+            payload.add(
+                "geom",
+                name="payload_rod0",
+                type="sphere",
+                size=[team.payload_radius],
+                mass=team.payload_mass,
+                contype=0,
+                conaffinity=0,
+            )
         for i in range(1, team.n_robots):
             # the weld's reference pose is the one of qpos0 (all yaws zero, rod on the anchors)
-            root.equality.add("weld", name=f"platform{i}", body1="payload",
-                              body2=f"robot{i}_platform", solref=[0.01, 1])
+            root.equality.add(
+                "weld",
+                name=f"platform{i}",
+                body1="payload",
+                body2=f"robot{i}_platform",
+                solref=[0.01, 1],
+            )
 
     # ------------------------------------------------------------ binding
     def bind(self, model) -> None:
@@ -236,8 +298,11 @@ class LeggedTeamModel:
         trunk0, platform_quat = quat[:, 0], _quat_mul(quat[:, 0], turn)
         offset = torch.tensor(self._payload_offset, dtype=qpos.dtype).expand(B, 3)
         lift = torch.tensor([0.0, 0.0, PLATFORM_OFFSET], dtype=qpos.dtype).expand(B, 3)
-        centre = (position[:, 0] + quat_rotate(trunk0, lift)[:, :2]
-                  + quat_rotate(platform_quat, offset)[:, :2])
+        centre = (
+            position[:, 0]
+            + quat_rotate(trunk0, lift)[:, :2]
+            + quat_rotate(platform_quat, offset)[:, :2]
+        )
         payload = torch.cat([centre, quat_yaw(platform_quat).unsqueeze(-1)], -1)
         return position, yaw, velocity, yaw_rate, payload
 
@@ -249,15 +314,23 @@ class LeggedTeamModel:
         return (height < FALL_HEIGHT) | (up < math.cos(FALL_TILT))
 
     # ------------------------------------------------------------ placing
-    def place(self, qpos: torch.Tensor, rows: torch.Tensor, robots: torch.Tensor,
-              robot_yaw: torch.Tensor, centre: torch.Tensor, heading: torch.Tensor) -> None:
+    def place(
+        self,
+        qpos: torch.Tensor,
+        rows: torch.Tensor,
+        robots: torch.Tensor,
+        robot_yaw: torch.Tensor,
+        centre: torch.Tensor,
+        heading: torch.Tensor,
+    ) -> None:
         """Stand the team at rest: trunks at the stance height with headings
         ``robot_yaw``, legs in the stance pose, platforms turned so that the rod (heading
         ``heading``) sits on its anchors. ``rows`` index ``qpos`` (already reset to qpos0)."""
         k, n = robots.shape[:2]
         half = robot_yaw / 2
-        quat = torch.stack([half.cos(), torch.zeros_like(half), torch.zeros_like(half),
-                            half.sin()], -1)  # [k, n, 4]
+        quat = torch.stack(
+            [half.cos(), torch.zeros_like(half), torch.zeros_like(half), half.sin()], -1
+        )  # [k, n, 4]
         qpos[rows, self.xy_q] = robots.reshape(k, -1)
         qpos[rows, self.z_q] = torch.full((k, n), self._height, dtype=qpos.dtype)
         qpos[rows, self.quat_q] = quat.reshape(k, -1)

@@ -73,16 +73,25 @@ class LocomotionPolicyController(JointPDController):
         decimation: physics substeps per policy step (4 at 5 ms: 50 Hz).
     """
 
-    def __init__(self, policy: str | Path | torch.nn.Module | Callable, *,
-                 spec: Go2Spec = GO2, default_pose: Sequence[float] | None = None,
-                 action_scale: float | Sequence[float] = 0.25,
-                 obs_scales: ObservationScales = ObservationScales(),
-                 joint_order: Sequence[str] = JOINT_ORDER, clip_actions: float = 100.0,
-                 kp: float = 20.0, kd: float = 0.5, decimation: int = 4):
+    def __init__(
+        self,
+        policy: str | Path | torch.nn.Module | Callable,
+        *,
+        spec: Go2Spec = GO2,
+        default_pose: Sequence[float] | None = None,
+        action_scale: float | Sequence[float] = 0.25,
+        obs_scales: ObservationScales = ObservationScales(),
+        joint_order: Sequence[str] = JOINT_ORDER,
+        clip_actions: float = 100.0,
+        kp: float = 20.0,
+        kd: float = 0.5,
+        decimation: int = 4,
+    ):
         super().__init__(spec=spec, kp=kp, kd=kd, decimation=decimation)
         if sorted(joint_order) != sorted(JOINT_ORDER):
-            raise ValueError(f"joint_order must be a permutation of {list(JOINT_ORDER)}, "
-                             f"got {list(joint_order)}")
+            raise ValueError(
+                f"joint_order must be a permutation of {list(JOINT_ORDER)}, got {list(joint_order)}"
+            )
         if not clip_actions > 0:
             raise ValueError(f"clip_actions must be > 0, got {clip_actions}")
         # policy index p is our joint order[p]
@@ -127,10 +136,17 @@ class LocomotionPolicyController(JointPDController):
         q = self._qpos[:, self._joint_q].to(torch.float32).view(B, n, 12)
         qd = self._qvel[:, self._joint_v].to(torch.float32).view(B, n, 12)
         s = self.obs_scales
-        return torch.cat([
-            omega * s.ang_vel, gravity, self._command * torch.tensor(s.command),
-            ((q - self.default_pose) * s.dof_pos)[..., self._order],
-            (qd * s.dof_vel)[..., self._order], self._last_action], -1)
+        return torch.cat(
+            [
+                omega * s.ang_vel,
+                gravity,
+                self._command * torch.tensor(s.command),
+                ((q - self.default_pose) * s.dof_pos)[..., self._order],
+                (qd * s.dof_vel)[..., self._order],
+                self._last_action,
+            ],
+            -1,
+        )
 
     @torch.no_grad()
     def joint_targets(self) -> torch.Tensor:
@@ -140,7 +156,8 @@ class LocomotionPolicyController(JointPDController):
         # A simulation gone unstable gives a non-finite observation, hence action: hold the
         # default pose there; the env restores and flags that simulation as a failure.
         action = torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0).clamp(
-            -self.clip_actions, self.clip_actions)
+            -self.clip_actions, self.clip_actions
+        )
         self._last_action = action
         ours = torch.empty_like(action)
         ours[..., self._order] = action
@@ -160,8 +177,9 @@ def load_policy(policy: str | Path | torch.nn.Module | Callable) -> Callable:
         try:
             import onnxruntime
         except ImportError as err:
-            raise ImportError("policy: an ONNX policy needs onnxruntime "
-                              "(pip install 'torchrl-collab[onnx]')") from err
+            raise ImportError(
+                "policy: an ONNX policy needs onnxruntime (pip install 'torchrl-collab[onnx]')"
+            ) from err
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         name = session.get_inputs()[0].name
 

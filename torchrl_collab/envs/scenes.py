@@ -123,25 +123,37 @@ class TransportScene:
 
 def _add_obstacle(root, name: str, obstacle: Obstacle) -> None:
     half_height = OBSTACLE_HEIGHT / 2
-    common = dict(name=name, pos=[*obstacle.centre, half_height], euler=[0, 0, obstacle.yaw],
-                  contype=OBSTACLE_BIT, conaffinity=TEAM_BIT, rgba=[0.55, 0.35, 0.25, 1])
+    common = dict(
+        name=name,
+        pos=[*obstacle.centre, half_height],
+        euler=[0, 0, obstacle.yaw],
+        contype=OBSTACLE_BIT,
+        conaffinity=TEAM_BIT,
+        rgba=[0.55, 0.35, 0.25, 1],
+    )
     if obstacle.kind == "box":
         root.worldbody.add("geom", type="box", size=[*obstacle.size, half_height], **common)
     else:
         root.worldbody.add("geom", type="cylinder", size=[obstacle.size[0], half_height], **common)
 
 
-def wall(a: tuple[float, float], b: tuple[float, float],
-         thickness: float = WALL_THICKNESS) -> Obstacle:
+def wall(
+    a: tuple[float, float], b: tuple[float, float], thickness: float = WALL_THICKNESS
+) -> Obstacle:
     """A box wall whose centre line runs from ``a`` to ``b``."""
     (ax, ay), (bx, by) = a, b
     length = math.hypot(bx - ax, by - ay)
-    return Obstacle("box", ((ax + bx) / 2, (ay + by) / 2), (length / 2, thickness / 2),
-                    math.atan2(by - ay, bx - ax))
+    return Obstacle(
+        "box",
+        ((ax + bx) / 2, (ay + by) / 2),
+        (length / 2, thickness / 2),
+        math.atan2(by - ay, bx - ax),
+    )
 
 
-def _room(x_min: float, x_max: float, y_min: float, y_max: float,
-          open_sides: tuple[str, ...] = ()) -> list[Obstacle]:
+def _room(
+    x_min: float, x_max: float, y_min: float, y_max: float, open_sides: tuple[str, ...] = ()
+) -> list[Obstacle]:
     """Walls just outside a rectangle; ``open_sides`` among 'left', 'right', 'bottom', 'top'."""
     t = WALL_THICKNESS / 2
     sides = {
@@ -153,8 +165,14 @@ def _room(x_min: float, x_max: float, y_min: float, y_max: float,
     return [w for side, w in sides.items() if side not in open_sides]
 
 
-def gate(width: float = 1.5, depth: float = 0.8, *, arena_length: float = 9.0,
-         arena_width: float = 6.0, name: str = "gate") -> TransportScene:
+def gate(
+    width: float = 1.5,
+    depth: float = 0.8,
+    *,
+    arena_length: float = 9.0,
+    arena_width: float = 6.0,
+    name: str = "gate",
+) -> TransportScene:
     """A wall across a closed arena with one gate of ``width`` x ``depth`` (m) at its centre.
 
     The payload starts in a 1.0 m x 2.0 m region centred 2.5 m before the wall's
@@ -171,9 +189,11 @@ def gate(width: float = 1.5, depth: float = 0.8, *, arena_length: float = 9.0,
     ]
     start_x = -depth / 2 - 2.1
     return TransportScene(
-        name=name, obstacles=tuple(obstacles),
+        name=name,
+        obstacles=tuple(obstacles),
         start=Region((start_x, 0.0), (0.5, 1.0)),
-        destination=(2.5, 0.0), bounds=(-hx, hx, -hy, hy),
+        destination=(2.5, 0.0),
+        bounds=(-hx, hx, -hy, hy),
         extras={"gate_width": width, "gate_depth": depth},
     )
 
@@ -209,13 +229,16 @@ def corridor(length: float = 2.7, width: float = 1.3, corner_deg: float = 117.0)
         obstacles += [wall(entry, joint), wall(joint, end)]
     room_x, room_half_y = 4.0, 2.0
     obstacles += _room(-room_x, 0.0, -room_half_y, room_half_y, open_sides=("right",))
-    obstacles += [wall((0.0, width / 2), (0.0, room_half_y)),
-                  wall((0.0, -width / 2), (0.0, -room_half_y))]
+    obstacles += [
+        wall((0.0, width / 2), (0.0, room_half_y)),
+        wall((0.0, -width / 2), (0.0, -room_half_y)),
+    ]
     goal = (exit_[0] + 1.2 * d2[0], exit_[1] + 1.2 * d2[1])
     xs = [-room_x, goal[0] + 1.0, exit_[0] + 1.0]
     ys = [-room_half_y, room_half_y, goal[1] + 1.0]
     return TransportScene(
-        name="corridor", obstacles=tuple(obstacles),
+        name="corridor",
+        obstacles=tuple(obstacles),
         start=Region((-2.0, 0.0), (0.5, 0.5)),
         destination=(round(goal[0], 6), round(goal[1], 6)),
         bounds=(min(xs), max(xs), min(ys), max(ys)),
@@ -223,8 +246,14 @@ def corridor(length: float = 2.7, width: float = 1.3, corner_deg: float = 117.0)
     )
 
 
-def forest(length: float = 7.2, width: float = 3.3, *, columns: int = 3,
-           tree_radius: float = 0.2, range_rays: int = 8) -> TransportScene:
+def forest(
+    length: float = 7.2,
+    width: float = 3.3,
+    *,
+    columns: int = 3,
+    tree_radius: float = 0.2,
+    range_rays: int = 8,
+) -> TransportScene:
     """A ``length`` x ``width`` strip with sparse trees, redrawn at every reset.
 
     Trees stand in ``columns`` columns of two, each column jittered along x and
@@ -256,14 +285,18 @@ def forest(length: float = 7.2, width: float = 3.3, *, columns: int = 3,
         return torch.stack([xs, ys], -1).reshape(n, 2 * columns, 2)
 
     default = sample_layout(1, torch.Generator().manual_seed(0))[0]
-    movable = tuple(Obstacle("cylinder", (float(x), float(y)), (tree_radius,))
-                    for x, y in default.tolist())
+    movable = tuple(
+        Obstacle("cylinder", (float(x), float(y)), (tree_radius,)) for x, y in default.tolist()
+    )
     return TransportScene(
-        name="forest", obstacles=tuple(obstacles),
+        name="forest",
+        obstacles=tuple(obstacles),
         start=Region((-1.9, 0.0), (0.3, 0.5)),
         destination=(length + 1.2, 0.0),
         bounds=(-start_room, length + goal_room, -half_w, half_w),
-        movable=movable, sample_layout=sample_layout, range_rays=range_rays,
+        movable=movable,
+        sample_layout=sample_layout,
+        range_rays=range_rays,
         extras={"forest_length": length, "forest_width": width, "tree_radius": tree_radius},
     )
 
@@ -292,5 +325,6 @@ def make_scene(scene: str | TransportScene) -> TransportScene:
         return scene
     if not isinstance(scene, str) or scene not in SCENES:
         raise ValueError(
-            f"scene must be one of {sorted(SCENES)} or a TransportScene, got {scene!r}")
+            f"scene must be one of {sorted(SCENES)} or a TransportScene, got {scene!r}"
+        )
     return SCENES[scene]()

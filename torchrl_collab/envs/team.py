@@ -146,8 +146,14 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
             direction[axis] = 1.0
             body.add("joint", name=f"robot{i}_{joint}", type=kind, axis=direction)
         body.add(
-            "geom", name=f"robot{i}_body", type="box", size=half, mass=robot.mass,
-            contype=TEAM_BIT, conaffinity=OBSTACLE_BIT, rgba=[0.2, 0.4, 0.8, 1],
+            "geom",
+            name=f"robot{i}_body",
+            type="box",
+            size=half,
+            mass=robot.mass,
+            contype=TEAM_BIT,
+            conaffinity=OBSTACLE_BIT,
+            rgba=[0.2, 0.4, 0.8, 1],
         )
         body.add("site", name=f"robot{i}_centre", size=[0.02])
         # Four collision points: box sites over the body's quadrants, a little
@@ -155,8 +161,12 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
         quarter = [robot.length / 4 + 0.01, robot.width / 4 + 0.01, half[2] + 0.02]
         for q, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, -1), (-1, 1))):
             body.add(
-                "site", name=f"robot{i}_point{q}", type="box", size=quarter,
-                pos=[sx * robot.length / 4, sy * robot.width / 4, 0], rgba=[1, 0, 0, 0.1],
+                "site",
+                name=f"robot{i}_point{q}",
+                type="box",
+                size=quarter,
+                pos=[sx * robot.length / 4, sy * robot.width / 4, 0],
+                rgba=[1, 0, 0, 0.1],
             )
         controller.add_actuators(root, body, prefix=f"robot{i}", robot=robot)
 
@@ -170,31 +180,55 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
     rod_mass = team.payload_mass / max(len(segments), 1)
     for k, (a, b) in enumerate(segments):
         payload.add(
-            "geom", name=f"payload_rod{k}", type="capsule", size=[team.payload_radius],
-            fromto=[a[0], a[1], 0, b[0], b[1], 0], mass=rod_mass,
-            contype=TEAM_BIT, conaffinity=OBSTACLE_BIT, rgba=[0.85, 0.6, 0.1, 1],
+            "geom",
+            name=f"payload_rod{k}",
+            type="capsule",
+            size=[team.payload_radius],
+            fromto=[a[0], a[1], 0, b[0], b[1], 0],
+            mass=rod_mass,
+            contype=TEAM_BIT,
+            conaffinity=OBSTACLE_BIT,
+            rgba=[0.85, 0.6, 0.1, 1],
         )
         centre, length = (a + b) / 2, float(np.linalg.norm(b - a))
         yaw = math.atan2(b[1] - a[1], b[0] - a[0])
         payload.add(
-            "site", name=f"payload_point{k}", type="box",
-            size=[length / 2 + team.payload_radius + 0.02, team.payload_radius + 0.02,
-                  team.payload_radius + 0.02],
-            pos=[centre[0], centre[1], 0], euler=[0, 0, yaw], rgba=[1, 0, 0, 0.1],
+            "site",
+            name=f"payload_point{k}",
+            type="box",
+            size=[
+                length / 2 + team.payload_radius + 0.02,
+                team.payload_radius + 0.02,
+                team.payload_radius + 0.02,
+            ],
+            pos=[centre[0], centre[1], 0],
+            euler=[0, 0, yaw],
+            rgba=[1, 0, 0, 0.1],
         )
     if not segments:  # a single robot: a small puck so the payload has inertia
-        payload.add("geom", name="payload_rod0", type="sphere", size=[team.payload_radius],
-                    mass=team.payload_mass, contype=0, conaffinity=0)
+        payload.add(
+            "geom",
+            name="payload_rod0",
+            type="sphere",
+            size=[team.payload_radius],
+            mass=team.payload_mass,
+            contype=0,
+            conaffinity=0,
+        )
     for i, anchor in enumerate(anchors):
         payload.add("site", name=f"payload_anchor{i}", pos=[anchor[0], anchor[1], 0], size=[0.02])
         root.equality.add(
-            "connect", name=f"platform{i}", site1=f"payload_anchor{i}", site2=f"robot{i}_centre",
+            "connect",
+            name=f"platform{i}",
+            site1=f"payload_anchor{i}",
+            site2=f"robot{i}_centre",
             solref=[0.02, 1],
         )
 
 
-def add_collision_sensors(root: mjcf.RootElement, team: TeamSpec,
-                          obstacle_body: str | None = None) -> list[str]:
+def add_collision_sensors(
+    root: mjcf.RootElement, team: TeamSpec, obstacle_body: str | None = None
+) -> list[str]:
     """Contact sensors (count of contacts inside each collision-point site); returns their names.
 
     The robots' points come first (robot-major, 4 each), then the payload's. With
@@ -208,13 +242,25 @@ def add_collision_sensors(root: mjcf.RootElement, team: TeamSpec,
     names.extend(f"payload_point{k}" for k in range(len(_payload_segments(team.anchors()))))
     for name in names:
         match = {} if obstacle_body is None else {"body2": obstacle_body}
-        root.sensor.add("contact", name=f"{name}_contact", site=name, data="found",
-                        reduce="mindist", num=1, **match)
+        root.sensor.add(
+            "contact",
+            name=f"{name}_contact",
+            site=name,
+            data="found",
+            reduce="mindist",
+            num=1,
+            **match,
+        )
     return names
 
 
-def add_range_sensors(root: mjcf.RootElement, team: TeamSpec, num_rays: int, cutoff: float,
-                      height: float = RANGE_HEIGHT - ROBOT_HEIGHT):
+def add_range_sensors(
+    root: mjcf.RootElement,
+    team: TeamSpec,
+    num_rays: int,
+    cutoff: float,
+    height: float = RANGE_HEIGHT - ROBOT_HEIGHT,
+):
     """``num_rays`` horizontal range finders per robot, evenly spread in its body frame,
     ``height`` above the body's origin."""
     for i in range(team.n_robots):
@@ -222,11 +268,17 @@ def add_range_sensors(root: mjcf.RootElement, team: TeamSpec, num_rays: int, cut
         for r in range(num_rays):
             heading = 2 * math.pi * r / num_rays
             # A range finder looks along its site's +z axis: point it horizontally.
-            body.add("site", name=f"robot{i}_ray{r}", pos=[0, 0, height],
-                     zaxis=[math.cos(heading), math.sin(heading), 0], size=[0.01],
-                     rgba=[0, 1, 0, 0.2])
-            root.sensor.add("rangefinder", name=f"robot{i}_ray{r}", site=f"robot{i}_ray{r}",
-                            cutoff=cutoff)
+            body.add(
+                "site",
+                name=f"robot{i}_ray{r}",
+                pos=[0, 0, height],
+                zaxis=[math.cos(heading), math.sin(heading), 0],
+                size=[0.01],
+                rgba=[0, 1, 0, 0.2],
+            )
+            root.sensor.add(
+                "rangefinder", name=f"robot{i}_ray{r}", site=f"robot{i}_ray{r}", cutoff=cutoff
+            )
 
 
 def _payload_segments(anchors: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -271,10 +323,12 @@ class PlanarTeamModel:
             return int(model.joint(name).dofadr[0])
 
         self.xy_q = torch.tensor(
-            [[qadr(f"robot{i}_x"), qadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
+            [[qadr(f"robot{i}_x"), qadr(f"robot{i}_y")] for i in range(n)]
+        ).reshape(-1)
         self.yaw_q = torch.tensor([qadr(f"robot{i}_yaw") for i in range(n)])
         self.xy_v = torch.tensor(
-            [[vadr(f"robot{i}_x"), vadr(f"robot{i}_y")] for i in range(n)]).reshape(-1)
+            [[vadr(f"robot{i}_x"), vadr(f"robot{i}_y")] for i in range(n)]
+        ).reshape(-1)
         self.yaw_v = torch.tensor([vadr(f"robot{i}_yaw") for i in range(n)])
         self.payload_q = torch.tensor([qadr("payload_x"), qadr("payload_y"), qadr("payload_yaw")])
 
@@ -286,16 +340,27 @@ class PlanarTeamModel:
         """Planar position ``[B, n, 2]``, yaw ``[B, n, 1]``, velocity ``[B, n, 2]``, yaw
         rate ``[B, n, 1]`` of the robots and the payload's ``(x, y, yaw)`` ``[B, 3]``."""
         B, n = qpos.shape[0], self.team.n_robots
-        return (qpos[:, self.xy_q].view(B, n, 2), qpos[:, self.yaw_q].unsqueeze(-1),
-                qvel[:, self.xy_v].view(B, n, 2), qvel[:, self.yaw_v].unsqueeze(-1),
-                qpos[:, self.payload_q])
+        return (
+            qpos[:, self.xy_q].view(B, n, 2),
+            qpos[:, self.yaw_q].unsqueeze(-1),
+            qvel[:, self.xy_v].view(B, n, 2),
+            qvel[:, self.yaw_v].unsqueeze(-1),
+            qpos[:, self.payload_q],
+        )
 
     def fallen(self, qpos: torch.Tensor) -> torch.Tensor:
         """Planar bases never fall: ``[B, n]`` of False."""
         return torch.zeros(qpos.shape[0], self.team.n_robots, dtype=torch.bool)
 
-    def place(self, qpos: torch.Tensor, rows: torch.Tensor, robots: torch.Tensor,
-              robot_yaw: torch.Tensor, centre: torch.Tensor, heading: torch.Tensor) -> None:
+    def place(
+        self,
+        qpos: torch.Tensor,
+        rows: torch.Tensor,
+        robots: torch.Tensor,
+        robot_yaw: torch.Tensor,
+        centre: torch.Tensor,
+        heading: torch.Tensor,
+    ) -> None:
         """Write the robots' and the payload's poses into rows ``rows`` of ``qpos``."""
         k = robots.shape[0]
         qpos[rows, self.xy_q] = robots.reshape(k, -1)

@@ -67,8 +67,7 @@ class _TeamTerm(Transform):
 
     team_key: NestedKey
 
-    def __init__(self, *, in_keys: Sequence[NestedKey], term_key: NestedKey,
-                 team_key: NestedKey):
+    def __init__(self, *, in_keys: Sequence[NestedKey], term_key: NestedKey, team_key: NestedKey):
         super().__init__(in_keys=list(in_keys), out_keys=[term_key])
         self.term_key = term_key
         self.team_key = team_key
@@ -92,13 +91,17 @@ class _TeamTerm(Transform):
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        _set_spec(observation_spec, self.term_key,
-                  Unbounded((*observation_spec.shape, 1), device=observation_spec.device))
+        _set_spec(
+            observation_spec,
+            self.term_key,
+            Unbounded((*observation_spec.shape, 1), device=observation_spec.device),
+        )
         return observation_spec
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise RuntimeError(
-            f"{type(self).__name__} needs a step (t -> t+1): use it inside a TransformedEnv.")
+            f"{type(self).__name__} needs a step (t -> t+1): use it inside a TransformedEnv."
+        )
 
 
 class MoveForwardReward(_TeamTerm):
@@ -120,11 +123,17 @@ class MoveForwardReward(_TeamTerm):
         torch.Size([2, 2, 1])
     """
 
-    def __init__(self, weight: float = 1.0, *, position_key: NestedKey = ("payload", "position"),
-                 destination_key: NestedKey = "destination",
-                 term_key: NestedKey = ("reward_terms", "move_forward")):
-        super().__init__(in_keys=[position_key, destination_key], term_key=term_key,
-                         team_key=TEAM_REWARD_KEY)
+    def __init__(
+        self,
+        weight: float = 1.0,
+        *,
+        position_key: NestedKey = ("payload", "position"),
+        destination_key: NestedKey = "destination",
+        term_key: NestedKey = ("reward_terms", "move_forward"),
+    ):
+        super().__init__(
+            in_keys=[position_key, destination_key], term_key=term_key, team_key=TEAM_REWARD_KEY
+        )
         self.weight = _check_weight("MoveForwardReward", "weight", weight)
         self.position_key, self.destination_key = position_key, destination_key
 
@@ -156,27 +165,34 @@ class DestinationReward(_TeamTerm):
         term_key: where the term is written.
     """
 
-    def __init__(self, weight: float = 10.0, radius: float = 0.5, *,
-                 hold_steps: int | None = None,
-                 position_key: NestedKey = ("payload", "position"),
-                 destination_key: NestedKey = "destination",
-                 step_count_key: NestedKey = "step_count",
-                 term_key: NestedKey = ("reward_terms", "destination")):
+    def __init__(
+        self,
+        weight: float = 10.0,
+        radius: float = 0.5,
+        *,
+        hold_steps: int | None = None,
+        position_key: NestedKey = ("payload", "position"),
+        destination_key: NestedKey = "destination",
+        step_count_key: NestedKey = "step_count",
+        term_key: NestedKey = ("reward_terms", "destination"),
+    ):
         in_keys = [position_key, destination_key] + ([step_count_key] if hold_steps else [])
         super().__init__(in_keys=in_keys, term_key=term_key, team_key=TEAM_REWARD_KEY)
         self.weight = _check_weight("DestinationReward", "weight", weight)
         if not float(radius) > 0:
             raise ValueError(f"DestinationReward: radius must be > 0, got {radius}")
         if hold_steps is not None and (int(hold_steps) != hold_steps or hold_steps < 1):
-            raise ValueError(f"DestinationReward: hold_steps must be None or an integer >= 1, "
-                             f"got {hold_steps}")
+            raise ValueError(
+                f"DestinationReward: hold_steps must be None or an integer >= 1, got {hold_steps}"
+            )
         self.radius, self.hold_steps = float(radius), hold_steps
         self.position_key, self.destination_key = position_key, destination_key
         self.step_count_key = step_count_key
 
     def term(self, tensordict, next_tensordict):
-        distance = (next_tensordict.get(self.position_key)
-                    - next_tensordict.get(self.destination_key)).norm(dim=-1, keepdim=True)
+        distance = (
+            next_tensordict.get(self.position_key) - next_tensordict.get(self.destination_key)
+        ).norm(dim=-1, keepdim=True)
         inside = distance < self.radius
         if self.hold_steps is None:
             return inside * self.weight
@@ -199,20 +215,26 @@ class OpposingCommandCost(_TeamTerm):
         term_key: where the term is written.
     """
 
-    def __init__(self, weight: float = 1.0, *,
-                 command_key: NestedKey = ("agents", "linear_command"),
-                 position_key: NestedKey = ("agents", "position"),
-                 term_key: NestedKey = ("cost_terms", "opposing_command")):
-        super().__init__(in_keys=[command_key, position_key], term_key=term_key,
-                         team_key=TEAM_COST_KEY)
+    def __init__(
+        self,
+        weight: float = 1.0,
+        *,
+        command_key: NestedKey = ("agents", "linear_command"),
+        position_key: NestedKey = ("agents", "position"),
+        term_key: NestedKey = ("cost_terms", "opposing_command"),
+    ):
+        super().__init__(
+            in_keys=[command_key, position_key], term_key=term_key, team_key=TEAM_COST_KEY
+        )
         self.weight = _check_weight("OpposingCommandCost", "weight", weight)
         self.command_key, self.position_key = command_key, position_key
         self._pairs: dict[int, torch.Tensor] = {}
 
     def _pair_index(self, n: int, device) -> torch.Tensor:
         if n not in self._pairs:
-            self._pairs[n] = torch.tensor(list(itertools.combinations(range(n), 2)),
-                                          dtype=torch.long).reshape(-1, 2)
+            self._pairs[n] = torch.tensor(
+                list(itertools.combinations(range(n), 2)), dtype=torch.long
+            ).reshape(-1, 2)
         return self._pairs[n].to(device)
 
     def term(self, tensordict, next_tensordict):
@@ -241,10 +263,13 @@ class CollisionCost(_TeamTerm):
         term_key: where the term is written.
     """
 
-    def __init__(self, weight: float = 5.0, *,
-                 collision_keys: Sequence[NestedKey] = (("agents", "collision"),
-                                                        ("payload", "collision")),
-                 term_key: NestedKey = ("cost_terms", "collision")):
+    def __init__(
+        self,
+        weight: float = 5.0,
+        *,
+        collision_keys: Sequence[NestedKey] = (("agents", "collision"), ("payload", "collision")),
+        term_key: NestedKey = ("cost_terms", "collision"),
+    ):
         if not collision_keys:
             raise ValueError("CollisionCost: collision_keys must name at least one entry")
         super().__init__(in_keys=list(collision_keys), term_key=term_key, team_key=TEAM_COST_KEY)
@@ -276,8 +301,13 @@ class CostPenalty(Transform):
         ValueError: CostPenalty: coeff must be a finite number >= 0, got -1.0
     """
 
-    def __init__(self, coeff: float = 1.0, *, reward_key: NestedKey = TEAM_REWARD_KEY,
-                 cost_key: NestedKey = TEAM_COST_KEY):
+    def __init__(
+        self,
+        coeff: float = 1.0,
+        *,
+        reward_key: NestedKey = TEAM_REWARD_KEY,
+        cost_key: NestedKey = TEAM_COST_KEY,
+    ):
         super().__init__(in_keys=[cost_key], out_keys=[reward_key])
         self.coeff = _check_weight("CostPenalty", "coeff", coeff)
         self.reward_key, self.cost_key = reward_key, cost_key
@@ -324,19 +354,25 @@ class EpisodeMetrics(Transform):
     FLOAT_KEYS = ("reward", "cost", "straightness", "duration_s", "path_length")
     BOOL_KEYS = ("collided", "arrived", "fell", "physics_failure")
 
-    def __init__(self, *, control_dt: float, max_steps: int,
-                 position_key: NestedKey = ("payload", "position"),
-                 destination_key: NestedKey = "destination",
-                 collision_keys: Sequence[NestedKey] = (("agents", "collision"),
-                                                        ("payload", "collision")),
-                 reward_key: NestedKey = TEAM_REWARD_KEY, cost_key: NestedKey = TEAM_COST_KEY,
-                 fell_key: NestedKey = ("agents", "fell")):
+    def __init__(
+        self,
+        *,
+        control_dt: float,
+        max_steps: int,
+        position_key: NestedKey = ("payload", "position"),
+        destination_key: NestedKey = "destination",
+        collision_keys: Sequence[NestedKey] = (("agents", "collision"), ("payload", "collision")),
+        reward_key: NestedKey = TEAM_REWARD_KEY,
+        cost_key: NestedKey = TEAM_COST_KEY,
+        fell_key: NestedKey = ("agents", "fell"),
+    ):
         if not control_dt > 0:
             raise ValueError(f"EpisodeMetrics: control_dt must be > 0, got {control_dt}")
         if int(max_steps) != max_steps or max_steps < 1:
             raise ValueError(f"EpisodeMetrics: max_steps must be an integer >= 1, got {max_steps}")
-        super().__init__(in_keys=[position_key, destination_key, reward_key, cost_key,
-                                  *collision_keys])
+        super().__init__(
+            in_keys=[position_key, destination_key, reward_key, cost_key, *collision_keys]
+        )
         self.control_dt, self.max_steps = float(control_dt), int(max_steps)
         self.position_key, self.destination_key = position_key, destination_key
         self.collision_keys = list(collision_keys)
@@ -347,8 +383,12 @@ class EpisodeMetrics(Transform):
         shape = position.shape[:-1]
         zeros = torch.zeros(*shape, 1, device=position.device)
         out = {k: zeros.clone() for k in self.FLOAT_KEYS}
-        out.update({k: torch.zeros(*shape, 1, dtype=torch.bool, device=position.device)
-                    for k in self.BOOL_KEYS})
+        out.update(
+            {
+                k: torch.zeros(*shape, 1, dtype=torch.bool, device=position.device)
+                for k in self.BOOL_KEYS
+            }
+        )
         out["length"] = torch.zeros(*shape, 1, dtype=torch.int64, device=position.device)
         out["start_position"] = position.clone()
         return out
@@ -371,18 +411,24 @@ class EpisodeMetrics(Transform):
         touched = before["collided"]
         for key in self.collision_keys:
             touched = touched | (next_tensordict.get(key) > 0).flatten(batch_dims).any(
-                -1, keepdim=True)
+                -1, keepdim=True
+            )
         path_length = before["path_length"] + (position - tensordict.get(self.position_key)).norm(
-            dim=-1, keepdim=True)
+            dim=-1, keepdim=True
+        )
         start = before["start_position"]
         goal = next_tensordict.get(self.destination_key) - start
         along = ((position - start) * goal).sum(-1, keepdim=True) / goal.norm(
-            dim=-1, keepdim=True).clamp_min(1e-9)
+            dim=-1, keepdim=True
+        ).clamp_min(1e-9)
         straightness = torch.where(path_length > 1e-9, along / path_length.clamp_min(1e-9), 0.0)
         length = before["length"] + 1
         fell_now = next_tensordict.get(self.fell_key, None)
-        fell_now = torch.zeros_like(before["fell"]) if fell_now is None \
+        fell_now = (
+            torch.zeros_like(before["fell"])
+            if fell_now is None
             else fell_now.flatten(batch_dims).any(-1, keepdim=True)
+        )
         # a fall also terminates the episode, as a failure
         arrived = next_tensordict.get("terminated") & ~fell_now
         done = next_tensordict.get("done")
@@ -396,11 +442,13 @@ class EpisodeMetrics(Transform):
             "fell": before["fell"] | fell_now,
             "straightness": straightness,
             # the paper counts a trial that does not arrive as the full horizon
-            "duration_s": torch.where(done & ~arrived, self.max_steps * self.control_dt,
-                                      elapsed).to(torch.float32),
+            "duration_s": torch.where(
+                done & ~arrived, self.max_steps * self.control_dt, elapsed
+            ).to(torch.float32),
             "path_length": path_length,
             "length": length,
-            "physics_failure": before["physics_failure"] if failure is None
+            "physics_failure": before["physics_failure"]
+            if failure is None
             else before["physics_failure"] | failure,
             "start_position": start.clone(),
         }
@@ -410,8 +458,12 @@ class EpisodeMetrics(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         shape, device = observation_spec.shape, observation_spec.device
         leaves = {k: Unbounded((*shape, 1), device=device) for k in self.FLOAT_KEYS}
-        leaves.update({k: Categorical(2, (*shape, 1), dtype=torch.bool, device=device)
-                       for k in self.BOOL_KEYS})
+        leaves.update(
+            {
+                k: Categorical(2, (*shape, 1), dtype=torch.bool, device=device)
+                for k in self.BOOL_KEYS
+            }
+        )
         leaves["length"] = Unbounded((*shape, 1), dtype=torch.int64, device=device)
         leaves["start_position"] = Unbounded((*shape, 2), device=device)
         observation_spec["episode"] = Composite(leaves, shape=shape, device=device)

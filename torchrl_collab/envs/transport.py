@@ -35,8 +35,21 @@ ROBOTS = ("planar", "go2")
 
 #: Features of one robot's observation block, in order (``F = 15 + range_rays``).
 ROBOT_FEATURES = (
-    "destination_x", "destination_y", "x", "y", "last_x", "last_y", "vx", "vy",
-    "yaw_rate", "cos_yaw", "sin_yaw", "point0", "point1", "point2", "point3",
+    "destination_x",
+    "destination_y",
+    "x",
+    "y",
+    "last_x",
+    "last_y",
+    "vx",
+    "vy",
+    "yaw_rate",
+    "cos_yaw",
+    "sin_yaw",
+    "point0",
+    "point1",
+    "point2",
+    "point3",
 )
 
 
@@ -172,7 +185,8 @@ class TransportEnv(EnvBase):
         if frame_skip < 1 or abs(frame_skip * physics_timestep - control_dt) > 1e-9:
             raise ValueError(
                 f"control_dt must be a positive multiple of physics_timestep={physics_timestep}, "
-                f"got {control_dt}")
+                f"got {control_dt}"
+            )
         if not arrival_radius > 0:
             raise ValueError(f"arrival_radius must be > 0, got {arrival_radius}")
         if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
@@ -195,7 +209,8 @@ class TransportEnv(EnvBase):
 
         self.mjcf_model = self._build_mjcf(physics_timestep)
         self.mj_model = mujoco.MjModel.from_xml_string(
-            self.mjcf_model.to_xml_string(), self.mjcf_model.get_assets())
+            self.mjcf_model.to_xml_string(), self.mjcf_model.get_assets()
+        )
         self.batch = mujoco.batch.Batch(self.mj_model, num_envs, nthread=num_threads or 0)
         self._bind()
         self._make_specs()
@@ -213,17 +228,27 @@ class TransportEnv(EnvBase):
         if not self.team_model.gravity:
             root.option.flag.gravity = "disable"  # planar: nothing moves along z
             x0, x1, y0, y1 = self.scene.bounds
-            root.worldbody.add("geom", name="floor", type="plane", contype=0, conaffinity=0,
-                               pos=[(x0 + x1) / 2, (y0 + y1) / 2, 0],
-                               size=[(x1 - x0) / 2 + 1, (y1 - y0) / 2 + 1, 0.1],
-                               rgba=[0.92, 0.92, 0.92, 1])
+            root.worldbody.add(
+                "geom",
+                name="floor",
+                type="plane",
+                contype=0,
+                conaffinity=0,
+                pos=[(x0 + x1) / 2, (y0 + y1) / 2, 0],
+                size=[(x1 - x0) / 2 + 1, (y1 - y0) / 2 + 1, 0.1],
+                rgba=[0.92, 0.92, 0.92, 1],
+            )
         self._movable_names = self.scene.add_to(root)
         self.team_model.build(root, self.controller)  # a legged team brings its own floor
-        self._point_names = add_collision_sensors(root, self.team,
-                                                  self.team_model.obstacle_body)
+        self._point_names = add_collision_sensors(root, self.team, self.team_model.obstacle_body)
         if self.range_rays:
-            add_range_sensors(root, self.team, self.range_rays, self.range_cutoff,
-                              height=self.team_model.range_height)
+            add_range_sensors(
+                root,
+                self.team,
+                self.range_rays,
+                self.range_cutoff,
+                height=self.team_model.range_height,
+            )
         return root
 
     def _bind(self):
@@ -234,10 +259,15 @@ class TransportEnv(EnvBase):
             self.team_model.set_stance(*stance())  # a legged controller's standing pose
         sensors = [int(model.sensor(f"{p}_contact").adr[0]) for p in self._point_names]
         self._robot_points = torch.tensor(sensors[: 4 * n])
-        self._payload_points = torch.tensor(sensors[4 * n:])
+        self._payload_points = torch.tensor(sensors[4 * n :])
         self._ray_adr = torch.tensor(
-            [int(model.sensor(f"robot{i}_ray{r}").adr[0])
-             for i in range(n) for r in range(self.range_rays)], dtype=torch.long)
+            [
+                int(model.sensor(f"robot{i}_ray{r}").adr[0])
+                for i in range(n)
+                for r in range(self.range_rays)
+            ],
+            dtype=torch.long,
+        )
 
         self.controller.bind(batch, model, n)
         self._qpos = torch.from_numpy(batch.bind("qpos"))
@@ -246,8 +276,11 @@ class TransportEnv(EnvBase):
         self._state_np = batch.state
         self._saved_state = np.empty_like(self._state_np)
         self._warning_np = batch.warning
-        self._record = {"sensordata": np.zeros(
-            (self.num_envs, self.frame_skip, model.nsensordata), dtype=np.float64)}
+        self._record = {
+            "sensordata": np.zeros(
+                (self.num_envs, self.frame_skip, model.nsensordata), dtype=np.float64
+            )
+        }
         self._recorded = torch.from_numpy(self._record["sensordata"])
         if self._movable_names:
             geom_pos = torch.from_numpy(batch.expand("geom_pos"))
@@ -281,7 +314,8 @@ class TransportEnv(EnvBase):
             linear_command=Unbounded((B, n, 2), device=dev),
             fell=Categorical(2, (B, n, 1), dtype=torch.bool, device=dev),
             cost=Unbounded((B, n, 1), device=dev),
-            shape=(B, n), device=dev,
+            shape=(B, n),
+            device=dev,
         )
         self.observation_spec = Composite(
             agents=agents_obs,
@@ -289,30 +323,36 @@ class TransportEnv(EnvBase):
                 position=Unbounded((B, 2), device=dev),
                 yaw=Unbounded((B, 1), device=dev),
                 collision=Bounded(0.0, 1.0, (B, 1), device=dev),
-                shape=(B,), device=dev,
+                shape=(B,),
+                device=dev,
             ),
             state=Unbounded((B, n * F + 5), device=dev),
             destination=Unbounded((B, 2), device=dev),
             step_count=Bounded(0, self.max_steps, (B, 1), dtype=torch.int64, device=dev),
             physics_failure=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
-            shape=(B,), device=dev,
+            shape=(B,),
+            device=dev,
         )
         self.action_spec = Composite(
             agents=Composite(
                 action=Bounded(-high.expand(B, n, 3), high.expand(B, n, 3), (B, n, 3), device=dev),
-                shape=(B, n), device=dev,
+                shape=(B, n),
+                device=dev,
             ),
-            shape=(B,), device=dev,
+            shape=(B,),
+            device=dev,
         )
         self.reward_spec = Composite(
             agents=Composite(reward=Unbounded((B, n, 1), device=dev), shape=(B, n), device=dev),
-            shape=(B,), device=dev,
+            shape=(B,),
+            device=dev,
         )
         self.done_spec = Composite(
             done=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
             terminated=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
             truncated=Categorical(2, (B, 1), dtype=torch.bool, device=dev),
-            shape=(B,), device=dev,
+            shape=(B,),
+            device=dev,
         )
 
     # --------------------------------------------------------------- seeding
@@ -340,8 +380,9 @@ class TransportEnv(EnvBase):
         yaw = _uniform((k, n), self.scene.robot_yaw_range, gen)
         cos, sin = heading.cos()[:, None], heading.sin()[:, None]
         ax, ay = self._anchors[:, 0], self._anchors[:, 1]
-        robots = torch.stack([centre[:, :1] + cos * ax - sin * ay,
-                              centre[:, 1:] + sin * ax + cos * ay], -1)  # [k, n, 2]
+        robots = torch.stack(
+            [centre[:, :1] + cos * ax - sin * ay, centre[:, 1:] + sin * ax + cos * ay], -1
+        )  # [k, n, 2]
         rows = ids[:, None]
         self.team_model.place(self._qpos, rows, robots, yaw, centre, heading)
         if self._movable_names:
@@ -361,7 +402,8 @@ class TransportEnv(EnvBase):
         if action.shape[-3:] != (self.num_envs, self.n_agents, 3):
             raise ValueError(
                 f"('agents', 'action') must have shape {[self.num_envs, self.n_agents, 3]}, "
-                f"got {list(action.shape)}")
+                f"got {list(action.shape)}"
+            )
         if not bool(torch.isfinite(action).all()):
             finite = torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
             bad = (~finite).nonzero().squeeze(-1).tolist()
@@ -375,8 +417,9 @@ class TransportEnv(EnvBase):
         np.copyto(self._saved_state, self._state_np)
         failed = np.zeros(self.num_envs, dtype=bool)
         try:
-            self.controller.advance(self.batch, self.frame_skip, record=("sensordata",),
-                                    out=self._record)
+            self.controller.advance(
+                self.batch, self.frame_skip, record=("sensordata",), out=self._record
+            )
         except mujoco.batch.SimulationError as err:
             failed[err.ids] = True
         # Warning counters start at zero at every reset and recovery, so any count is new.
@@ -391,9 +434,13 @@ class TransportEnv(EnvBase):
         self._payload_collision.copy_(self._payload_contacts(contacts))
         self._step_count += 1
         c, s = yaw.cos(), yaw.sin()
-        linear_command = torch.stack([c * command[..., 0] - s * command[..., 1],
-                                      s * command[..., 0] + c * command[..., 1]], -1)
-        return self._observe(linear_command=linear_command, failed=torch.from_numpy(failed)[:, None])
+        linear_command = torch.stack(
+            [c * command[..., 0] - s * command[..., 1], s * command[..., 0] + c * command[..., 1]],
+            -1,
+        )
+        return self._observe(
+            linear_command=linear_command, failed=torch.from_numpy(failed)[:, None]
+        )
 
     def _recover(self, ids: np.ndarray) -> None:
         """Put failed simulations back in their state before the step.
@@ -410,36 +457,49 @@ class TransportEnv(EnvBase):
 
     # ------------------------------------------------------------ observing
     def _robot_contacts(self, sensordata: torch.Tensor) -> torch.Tensor:
-        return (sensordata[:, self._robot_points] > 0).to(torch.float32).view(
-            -1, self.n_agents, 4)
+        return (sensordata[:, self._robot_points] > 0).to(torch.float32).view(-1, self.n_agents, 4)
 
     def _payload_contacts(self, sensordata: torch.Tensor) -> torch.Tensor:
         if not len(self._payload_points):
             return torch.zeros(sensordata.shape[0], 1)
         return (sensordata[:, self._payload_points] > 0).any(-1, keepdim=True).to(torch.float32)
 
-    def _observe(self, *, linear_command: torch.Tensor | None = None,
-                 failed: torch.Tensor | None = None,
-                 reset_ids: torch.Tensor | None = None) -> TensorDictBase:
+    def _observe(
+        self,
+        *,
+        linear_command: torch.Tensor | None = None,
+        failed: torch.Tensor | None = None,
+        reset_ids: torch.Tensor | None = None,
+    ) -> TensorDictBase:
         B, n = self.num_envs, self.n_agents
         # one float64 -> float32 conversion of the (small) state rows, then views
         qpos, qvel = self._qpos.to(torch.float32), self._qvel.to(torch.float32)
         position, yaw, velocity, yaw_rate, payload = self.team_model.read(qpos, qvel)
         heading = torch.cat([yaw, payload[:, 2:3, None]], 1)  # robots' yaws, then the payload's
         cos, sin = heading.cos(), heading.sin()  # [B, n + 1, 1]
-        parts = [self._destination_f32.expand(B, n, 2), position, self._last_position,
-                 velocity, yaw_rate, cos[:, :n], sin[:, :n], self._collision]
+        parts = [
+            self._destination_f32.expand(B, n, 2),
+            position,
+            self._last_position,
+            velocity,
+            yaw_rate,
+            cos[:, :n],
+            sin[:, :n],
+            self._collision,
+        ]
         if self.range_rays:
-            ranges = self._sensordata[:, self._ray_adr].to(torch.float32).view(
-                B, n, self.range_rays)
+            ranges = (
+                self._sensordata[:, self._ray_adr].to(torch.float32).view(B, n, self.range_rays)
+            )
             # a range finder reads -1 when nothing is within its cutoff
             parts.append(torch.where(ranges < 0, self.range_cutoff, ranges))
         blocks = torch.cat(parts, -1)  # [B, n, F]
         observation = blocks[:, self._cyclic].reshape(B, n, -1)
         elapsed = self._step_count.to(torch.float32) / self.max_steps
         payload_position = payload[:, :2]
-        state = torch.cat([blocks.reshape(B, -1), payload_position, cos[:, n], sin[:, n],
-                           elapsed], -1)
+        state = torch.cat(
+            [blocks.reshape(B, -1), payload_position, cos[:, n], sin[:, n], elapsed], -1
+        )
 
         zeros = torch.zeros(B, n, 1)
         agents = {
@@ -448,7 +508,8 @@ class TransportEnv(EnvBase):
             "velocity": velocity,
             "yaw": yaw,
             "collision": self._collision.clone(),
-            "linear_command": linear_command if linear_command is not None
+            "linear_command": linear_command
+            if linear_command is not None
             else torch.zeros(B, n, 2),
             "fell": self._fell.clone(),
             "cost": zeros,
@@ -465,17 +526,26 @@ class TransportEnv(EnvBase):
         }
         if reset_ids is None:
             arrived = (payload_position - self._destination_f32).norm(
-                dim=-1, keepdim=True) < self.arrival_radius
+                dim=-1, keepdim=True
+            ) < self.arrival_radius
             fell = self._fell.any(1)
             terminated = (arrived | fell) & ~failed
             truncated = ((self._step_count >= self.max_steps) | failed) & ~terminated
             agents["reward"] = zeros.clone()
-            out.update(terminated=terminated, truncated=truncated,
-                       done=terminated | truncated, physics_failure=failed)
+            out.update(
+                terminated=terminated,
+                truncated=truncated,
+                done=terminated | truncated,
+                physics_failure=failed,
+            )
         else:
             false = torch.zeros(B, 1, dtype=torch.bool)
-            out.update(terminated=false, truncated=false.clone(), done=false.clone(),
-                       physics_failure=false.clone())
+            out.update(
+                terminated=false,
+                truncated=false.clone(),
+                done=false.clone(),
+                physics_failure=false.clone(),
+            )
         out["agents"] = TensorDict(agents, batch_size=(B, n))
         td = TensorDict(out, batch_size=(B,))
         if self.device != torch.device("cpu"):
@@ -514,7 +584,8 @@ def _read_only_tensor(array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array)
 
 
-def _uniform(shape: tuple[int, ...], interval: tuple[float, float],
-             generator: torch.Generator) -> torch.Tensor:
+def _uniform(
+    shape: tuple[int, ...], interval: tuple[float, float], generator: torch.Generator
+) -> torch.Tensor:
     low, high = interval
     return low + (high - low) * torch.rand(shape, generator=generator, dtype=torch.float64)

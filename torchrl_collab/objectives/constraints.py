@@ -72,8 +72,7 @@ def check_extra_cost_names(names: Sequence[str], *, argument: str) -> tuple[str,
     for name in names:
         if not isinstance(name, str) or not name.isidentifier():
             raise ValueError(
-                f"{argument}: constraint names must be identifiers such as 'spacing', got "
-                f"{name!r}."
+                f"{argument}: constraint names must be identifiers such as 'spacing', got {name!r}."
             )
         if name == PRIMARY_COST:
             raise ValueError(
@@ -85,9 +84,7 @@ def check_extra_cost_names(names: Sequence[str], *, argument: str) -> tuple[str,
     return names
 
 
-def budget_table(
-    budgets, *, n_agents: int, constraint_names: Sequence[str]
-) -> torch.Tensor:
+def budget_table(budgets, *, n_agents: int, constraint_names: Sequence[str]) -> torch.Tensor:
     """Budgets of several constraints as a finite ``[n_agents, n_constraints]`` tensor.
 
     Args:
@@ -108,8 +105,7 @@ def budget_table(
     if isinstance(budgets, Mapping):
         if set(budgets) != set(names):
             raise ValueError(
-                f"budgets must have one entry per constraint {list(names)}, got "
-                f"{sorted(budgets)}."
+                f"budgets must have one entry per constraint {list(names)}, got {sorted(budgets)}."
             )
         columns = []
         for name in names:

@@ -244,7 +244,9 @@ class HAPPOLoss(ClipPPOLoss):
         self.cost_surrogate_type = cost_surrogate_type
         self.report_cost_surrogate = bool(report_cost_surrogate)
         self.multiplier = LagrangeMultiplier(
-            init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max,
+            init=multiplier_init,
+            lr=multiplier_lr,
+            max_value=multiplier_max,
             max_step=multiplier_max_step,
         )
         self.register_buffer("budget", torch.zeros(()))
@@ -254,7 +256,9 @@ class HAPPOLoss(ClipPPOLoss):
         self.extra_multipliers = nn.ModuleDict(
             {
                 name: LagrangeMultiplier(
-                    init=multiplier_init, lr=multiplier_lr, max_value=multiplier_max,
+                    init=multiplier_init,
+                    lr=multiplier_lr,
+                    max_value=multiplier_max,
                     max_step=multiplier_max_step,
                 )
                 for name in self.extra_costs
@@ -419,8 +423,9 @@ class HAPPOLoss(ClipPPOLoss):
         if not self.lagrangian:
             raise RuntimeError("update_multipliers needs HAPPOLoss(lagrangian=True).")
         surrogates = self._per_constraint(cost_surrogates, "cost_surrogates")
-        residuals = surrogates - episode_to_step_budget(self.budgets, self.gamma,
-                                                        self.episode_length)
+        residuals = surrogates - episode_to_step_budget(
+            self.budgets, self.gamma, self.episode_length
+        )
         multipliers = [self.multiplier, *self.extra_multipliers.values()]
         return torch.stack([m.update(r) for m, r in zip(multipliers, residuals, strict=True)])
 

@@ -205,8 +205,14 @@ class LagrangeMultiplier(nn.Module):
         0.05000000074505806
     """
 
-    def __init__(self, *, init: float = 0.0, lr: float = 1.0, max_value: float | None = None,
-                 max_step: float | None = None):
+    def __init__(
+        self,
+        *,
+        init: float = 0.0,
+        lr: float = 1.0,
+        max_value: float | None = None,
+        max_step: float | None = None,
+    ):
         super().__init__()
         check_positive("multiplier_init", init, allow_zero=True)
         check_positive("multiplier_lr", lr, allow_zero=True)

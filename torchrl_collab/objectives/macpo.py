@@ -273,8 +273,7 @@ class MACPOUpdate(SequentialUpdate):
             hv = torch.autograd.grad(kl_grad @ v, params, retain_graph=True)
             return parameters_to_vector(hv) + self.cg_damping * v
 
-        c = float(cost_s.detach() - episode_to_step_budget(budget, self.gamma,
-                                                          self.episode_length))
+        c = float(cost_s.detach() - episode_to_step_budget(budget, self.gamma, self.episode_length))
         row["constraint_value"] = torch.tensor(c)
         if not (torch.isfinite(g).all() and torch.isfinite(b).all() and math.isfinite(c)):
             row["skipped_steps"] = torch.tensor(1.0)

@@ -144,8 +144,9 @@ class SequentialUpdate(nn.Module):
     ):
         super().__init__()
         if budget_horizon not in BUDGET_HORIZONS:
-            raise ValueError(f"budget_horizon must be one of {BUDGET_HORIZONS}, "
-                             f"got {budget_horizon!r}.")
+            raise ValueError(
+                f"budget_horizon must be one of {BUDGET_HORIZONS}, got {budget_horizon!r}."
+            )
         self.budget_horizon = budget_horizon
         self.episode_length: float | None = None  # estimated from each batch
         if not isinstance(policy, MultiAgentPolicy):

@@ -124,9 +124,14 @@ class TransportEnvAdapter(EnvAdapter):
         from torchrl_collab.evaluation import evaluate
 
         # the team the policy was trained with (e.g. three robots), on unseen seeds
-        return evaluate(policy, scene=config.scene, trials=config.eval_trials,
-                        seed=config.evaluation_seed, robot=config.robot,
-                        env_kwargs={"team": self.base_env.team})
+        return evaluate(
+            policy,
+            scene=config.scene,
+            trials=config.eval_trials,
+            seed=config.evaluation_seed,
+            robot=config.robot,
+            env_kwargs={"team": self.base_env.team},
+        )
 
     def plot_evaluation(self, result, path: Path) -> None:
         from torchrl_collab import plotting
@@ -162,9 +167,14 @@ class EpisodeSumsAdapter(EnvAdapter):
         {'episodes': 1.0, 'episode/reward': 3.0, 'episode/cost': 6.0}
     """
 
-    def __init__(self, reward_key: NestedKey, cost_key: NestedKey, *,
-                 done_key: NestedKey = "done",
-                 evaluate: Callable[[Any, Any], dict] | None = None):
+    def __init__(
+        self,
+        reward_key: NestedKey,
+        cost_key: NestedKey,
+        *,
+        done_key: NestedKey = "done",
+        evaluate: Callable[[Any, Any], dict] | None = None,
+    ):
         self.reward_key, self.cost_key = unravel_key(reward_key), unravel_key(cost_key)
         self.done_key = unravel_key(done_key)
         self._evaluate = evaluate

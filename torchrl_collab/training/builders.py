@@ -29,25 +29,38 @@ PENALTY_METHODS = ("happo", "mappo")
 ALLOCATORS = {"safe_happo": "ei", "uca": "uniform", "macpo": "ei"}
 
 
-def build_env(config: TrainConfig, *, num_envs: int | None = None,
-              seed: int | None = None) -> TransformedEnv:
+def build_env(
+    config: TrainConfig, *, num_envs: int | None = None, seed: int | None = None
+) -> TransformedEnv:
     """The training env: :func:`make_env` on ``config.scene``, with the cost penalty if the
     method is reward-only."""
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
     extra = {}
     if config.tracking == "legged":  # planar bases that follow commands as the Go2 does
         extra["controller"] = PlanarVelocityController(lag=LEGGED_TRACKING)
-    return make_env(config.scene, num_envs=num_envs or config.num_envs,
-                    seed=config.seed if seed is None else seed, cost_penalty=penalty,
-                    num_threads=config.num_threads or None, robot=config.robot, **extra)
+    return make_env(
+        config.scene,
+        num_envs=num_envs or config.num_envs,
+        seed=config.seed if seed is None else seed,
+        cost_penalty=penalty,
+        num_threads=config.num_threads or None,
+        robot=config.robot,
+        **extra,
+    )
 
 
 def build_policy_and_update(config: TrainConfig, env):
     """The method's policy (what acts in the env) and its update (what trains it)."""
-    common = dict(num_epochs=config.epochs, num_minibatches=config.minibatches,
-                  clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coeff,
-                  gamma=config.gamma, lmbda=config.gae_lambda,
-                  max_grad_norm=config.max_grad_norm, seed=config.seed)
+    common = dict(
+        num_epochs=config.epochs,
+        num_minibatches=config.minibatches,
+        clip_epsilon=config.clip_epsilon,
+        entropy_coeff=config.entropy_coeff,
+        gamma=config.gamma,
+        lmbda=config.gae_lambda,
+        max_grad_norm=config.max_grad_norm,
+        seed=config.seed,
+    )
     init_scale = math.exp(config.init_log_std)  # the actors' initial std
     if config.method == "mappo":
         actor, critic = make_mappo_modules(env, num_cells=config.hidden, init_scale=init_scale)
@@ -55,22 +68,39 @@ def build_policy_and_update(config: TrainConfig, env):
     policy = make_agent_actors(env, num_cells=config.hidden, init_scale=init_scale)
     reward_critic = make_critic(env, num_cells=config.hidden)
     constrained = config.method in ALLOCATORS
-    cost_critic = make_critic(env, value_key="cost_value", num_cells=config.hidden) \
-        if constrained else None
+    cost_critic = (
+        make_critic(env, value_key="cost_value", num_cells=config.hidden) if constrained else None
+    )
     if config.method == "macpo":
-        update = MACPOUpdate(policy, reward_critic, cost_critic, target_kl=config.target_kl,
-                             gamma=config.gamma, lmbda=config.gae_lambda,
-                             critic_lr=config.critic_lr, critic_epochs=config.epochs,
-                             critic_minibatches=config.minibatches,
-                             max_grad_norm=config.max_grad_norm,
-                             budget_horizon=config.budget_horizon, seed=config.seed)
+        update = MACPOUpdate(
+            policy,
+            reward_critic,
+            cost_critic,
+            target_kl=config.target_kl,
+            gamma=config.gamma,
+            lmbda=config.gae_lambda,
+            critic_lr=config.critic_lr,
+            critic_epochs=config.epochs,
+            critic_minibatches=config.minibatches,
+            max_grad_norm=config.max_grad_norm,
+            budget_horizon=config.budget_horizon,
+            seed=config.seed,
+        )
         return policy, update
     update = SequentialHAPPOUpdate(
-        policy, reward_critic, cost_critic, lagrangian=constrained, lr=config.actor_lr,
-        critic_lr=config.critic_lr, multiplier_init=config.lagrangian_init,
-        multiplier_lr=config.lagrangian_lr, multiplier_max=config.lagrangian_max,
+        policy,
+        reward_critic,
+        cost_critic,
+        lagrangian=constrained,
+        lr=config.actor_lr,
+        critic_lr=config.critic_lr,
+        multiplier_init=config.lagrangian_init,
+        multiplier_lr=config.lagrangian_lr,
+        multiplier_max=config.lagrangian_max,
         multiplier_max_step=config.lagrangian_max_step or None,
-        budget_horizon=config.budget_horizon, **common)
+        budget_horizon=config.budget_horizon,
+        **common,
+    )
     return policy, update
 
 
@@ -86,8 +116,15 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
     if kind is None:
         return None
     if kind == "uniform":
-        return UniformAllocator(n_agents, reward_weight=config.reward_weight,
-                                cost_weight=config.cost_weight)
-    return EIAllocator(n_agents, window=config.allocator_window, min_share=config.min_share,
-                       acquisition=config.acquisition, reward_weight=config.reward_weight,
-                       cost_weight=config.cost_weight, seed=config.seed)
+        return UniformAllocator(
+            n_agents, reward_weight=config.reward_weight, cost_weight=config.cost_weight
+        )
+    return EIAllocator(
+        n_agents,
+        window=config.allocator_window,
+        min_share=config.min_share,
+        acquisition=config.acquisition,
+        reward_weight=config.reward_weight,
+        cost_weight=config.cost_weight,
+        seed=config.seed,
+    )

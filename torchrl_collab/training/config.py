@@ -46,23 +46,37 @@ class TrainConfig:
 
     method: str = field(default="safe_happo", metadata={"cli": False})
     scene: str = field(default="gate", metadata={"help": f"one of {SCENE_NAMES}"})
-    robot: str = field(default="planar", metadata={
-        "help": f"one of {ROBOT_NAMES}: planar velocity bases or Go2 quadrupeds on legs"})
-    tracking: str = field(default="ideal", metadata={
-        "help": "planar bases: 'ideal' (track within 0.05 s) or 'legged' (the Go2 trot's "
-                "fitted lag and noise, randomised, so the policy learns commands legs follow)"})
-    init_from: str = field(default="", metadata={
-        "help": "start from the networks (and multipliers) of this checkpoint.pt, "
-                "e.g. a planar run to fine-tune on --robot go2"})
+    robot: str = field(
+        default="planar",
+        metadata={"help": f"one of {ROBOT_NAMES}: planar velocity bases or Go2 quadrupeds on legs"},
+    )
+    tracking: str = field(
+        default="ideal",
+        metadata={
+            "help": "planar bases: 'ideal' (track within 0.05 s) or 'legged' (the Go2 trot's "
+            "fitted lag and noise, randomised, so the policy learns commands legs follow)"
+        },
+    )
+    init_from: str = field(
+        default="",
+        metadata={
+            "help": "start from the networks (and multipliers) of this checkpoint.pt, "
+            "e.g. a planar run to fine-tune on --robot go2"
+        },
+    )
     total_frames: int = field(default=8_100_000, metadata={"help": "env steps in all"})
     num_envs: int = field(default=300, metadata={"help": "parallel envs (300 in the paper)"})
     rollout_steps: int = field(default=100, metadata={"help": "steps per env per iteration"})
     seed: int = 0
     run_dir: str = field(default="", metadata={"help": "default: runs/<method>_<scene>_s<seed>"})
     resume: str = field(default="", metadata={"help": "continue the run in this directory"})
-    device: str = field(default="cpu", metadata={
-        "help": "device of the networks; only 'cpu' so far (the update builds its tensors on "
-                "the CPU)"})
+    device: str = field(
+        default="cpu",
+        metadata={
+            "help": "device of the networks; only 'cpu' so far (the update builds its tensors on "
+            "the CPU)"
+        },
+    )
     num_threads: int = field(default=0, metadata={"help": "MuJoCo threads (0: all CPUs)"})
     logger: str = field(default="csv", metadata={"help": f"one of {LOGGERS}"})
     eval_trials: int = field(default=100, metadata={"help": "trials of the final evaluation"})
@@ -79,14 +93,22 @@ class TrainConfig:
     lagrangian_lr: float = field(default=3.0, metadata={"help": "alpha of the lambda update"})
     lagrangian_init: float = 0.0
     lagrangian_max: float = field(default=100.0, metadata={"help": "cap of each lambda"})
-    lagrangian_max_step: float = field(default=0.05, metadata={
-        "help": "bound on each lambda step (0: unbounded, the paper's update)"})
-    budget_horizon: str = field(default="episode", metadata={
-        "help": f"one of {BUDGET_HORIZONS}: the per-step budget is c_i / H with "
-                "H = (1-gamma^L)/(1-gamma) at the mean episode length L ('episode') or "
-                "H = 1/(1-gamma) ('discounted')"})
-    cost_penalty: float = field(default=1.0, metadata={
-        "help": "coefficient of the cost folded into the reward (happo, mappo)"})
+    lagrangian_max_step: float = field(
+        default=0.05,
+        metadata={"help": "bound on each lambda step (0: unbounded, the paper's update)"},
+    )
+    budget_horizon: str = field(
+        default="episode",
+        metadata={
+            "help": f"one of {BUDGET_HORIZONS}: the per-step budget is c_i / H with "
+            "H = (1-gamma^L)/(1-gamma) at the mean episode length L ('episode') or "
+            "H = 1/(1-gamma) ('discounted')"
+        },
+    )
+    cost_penalty: float = field(
+        default=1.0,
+        metadata={"help": "coefficient of the cost folded into the reward (happo, mappo)"},
+    )
 
     # optimisation (HARL's defaults where they exist)
     actor_lr: float = 5e-4
@@ -99,8 +121,10 @@ class TrainConfig:
     gae_lambda: float = 0.95
     max_grad_norm: float = 10.0
     hidden: tuple[int, ...] = (128, 128)
-    init_log_std: float = field(default=math.log(0.5), metadata={
-        "help": "log of the actors' initial standard deviation (log 0.5: std 0.5)"})
+    init_log_std: float = field(
+        default=math.log(0.5),
+        metadata={"help": "log of the actors' initial standard deviation (log 0.5: std 0.5)"},
+    )
     target_kl: float = field(default=0.01, metadata={"help": "MACPO's KL bound"})
 
     def __post_init__(self):
@@ -108,18 +132,34 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field and its allowed values."""
-        choices = {"method": METHODS, "logger": LOGGERS, "acquisition": ACQUISITIONS,
-                   "budget_horizon": BUDGET_HORIZONS, "scene": SCENE_NAMES,
-                   "robot": ROBOT_NAMES, "tracking": TRACKINGS}
+        choices = {
+            "method": METHODS,
+            "logger": LOGGERS,
+            "acquisition": ACQUISITIONS,
+            "budget_horizon": BUDGET_HORIZONS,
+            "scene": SCENE_NAMES,
+            "robot": ROBOT_NAMES,
+            "tracking": TRACKINGS,
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
-                raise ValueError(f"--{_flag(name)} must be one of {list(allowed)}, "
-                                 f"got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"--{_flag(name)} must be one of {list(allowed)}, got {getattr(self, name)!r}"
+                )
         if self.device != "cpu":
-            raise ValueError(f"--device must be 'cpu' (networks and updates on other devices "
-                             f"are not supported yet), got {self.device!r}")
-        positive_int = ("total_frames", "num_envs", "rollout_steps", "eval_trials",
-                        "allocator_window", "epochs", "minibatches")
+            raise ValueError(
+                f"--device must be 'cpu' (networks and updates on other devices "
+                f"are not supported yet), got {self.device!r}"
+            )
+        positive_int = (
+            "total_frames",
+            "num_envs",
+            "rollout_steps",
+            "eval_trials",
+            "allocator_window",
+            "epochs",
+            "minibatches",
+        )
         for name in positive_int:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{_flag(name)} must be >= 1, got {getattr(self, name)}")
@@ -127,23 +167,35 @@ class TrainConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"--{_flag(name)} must be > 0, got {getattr(self, name)}")
-        non_negative = ("entropy_coeff", "reward_weight", "cost_weight", "lagrangian_lr",
-                        "lagrangian_init", "lagrangian_max_step", "cost_penalty", "num_threads")
+        non_negative = (
+            "entropy_coeff",
+            "reward_weight",
+            "cost_weight",
+            "lagrangian_lr",
+            "lagrangian_init",
+            "lagrangian_max_step",
+            "cost_penalty",
+            "num_threads",
+        )
         for name in non_negative:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"--{_flag(name)} must be >= 0, got {getattr(self, name)}")
         if not self.lagrangian_max > self.lagrangian_init:
-            raise ValueError(f"--lagrangian-max must be > --lagrangian-init "
-                             f"({self.lagrangian_init}), got {self.lagrangian_max}")
+            raise ValueError(
+                f"--lagrangian-max must be > --lagrangian-init "
+                f"({self.lagrangian_init}), got {self.lagrangian_max}"
+            )
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.min_share < 0.5:
             raise ValueError(f"--min-share must be in [0, 0.5), got {self.min_share}")
         if self.tracking == "legged" and self.robot != "planar":
-            raise ValueError("--tracking legged makes planar bases follow commands as legs "
-                             f"do; with --robot {self.robot} the legs are simulated, use "
-                             "--tracking ideal")
+            raise ValueError(
+                "--tracking legged makes planar bases follow commands as legs "
+                f"do; with --robot {self.robot} the legs are simulated, use "
+                "--tracking ideal"
+            )
         if not math.isfinite(self.init_log_std):
             raise ValueError(f"--init-log-std must be a finite number, got {self.init_log_std}")
         if not self.hidden or any(h < 1 for h in self.hidden):
@@ -178,7 +230,8 @@ def _flag(name: str) -> str:
 def build_parser(description: str, defaults: TrainConfig) -> argparse.ArgumentParser:
     """A parser with one flag per :class:`TrainConfig` field, defaulting to ``defaults``."""
     parser = argparse.ArgumentParser(
-        description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     hints = typing.get_type_hints(TrainConfig)
     for f in dataclasses.fields(TrainConfig):
         if not f.metadata.get("cli", True):
@@ -186,18 +239,22 @@ def build_parser(description: str, defaults: TrainConfig) -> argparse.ArgumentPa
         kind, default = hints[f.name], getattr(defaults, f.name)
         help_text = f.metadata.get("help", " ")
         if kind is bool:
-            parser.add_argument(f"--{_flag(f.name)}", action=argparse.BooleanOptionalAction,
-                                default=default, help=help_text)
+            parser.add_argument(
+                f"--{_flag(f.name)}",
+                action=argparse.BooleanOptionalAction,
+                default=default,
+                help=help_text,
+            )
         elif typing.get_origin(kind) is tuple:
-            parser.add_argument(f"--{_flag(f.name)}", type=int, nargs="+", default=default,
-                                help=help_text)
+            parser.add_argument(
+                f"--{_flag(f.name)}", type=int, nargs="+", default=default, help=help_text
+            )
         else:
             parser.add_argument(f"--{_flag(f.name)}", type=kind, default=default, help=help_text)
     return parser
 
 
-def parse_config(argv: list[str] | None, *, description: str,
-                 defaults: TrainConfig) -> TrainConfig:
+def parse_config(argv: list[str] | None, *, description: str, defaults: TrainConfig) -> TrainConfig:
     """Parse ``argv`` into a validated :class:`TrainConfig` (errors exit with a clear message).
 
     With ``--resume RUN_DIR`` the saved ``config.json`` of that run is loaded

@@ -85,9 +85,17 @@ class Trainer:
         ([1, 2], 1)
     """
 
-    def __init__(self, config: TrainConfig, env, policy, update, *,
-                 allocator: BudgetAllocator | None = None, max_rollbacks: int = 3,
-                 env_adapter: EnvAdapter | None = None):
+    def __init__(
+        self,
+        config: TrainConfig,
+        env,
+        policy,
+        update,
+        *,
+        allocator: BudgetAllocator | None = None,
+        max_rollbacks: int = 3,
+        env_adapter: EnvAdapter | None = None,
+    ):
         self.config = config
         self.env, self.policy, self.update, self.allocator = env, policy, update, allocator
         self.max_rollbacks = max_rollbacks
@@ -118,9 +126,13 @@ class Trainer:
         cfg = self.config
         remaining = cfg.total_frames - self.frames
         if remaining > 0:
-            collector = Collector(self.env, self.policy, frames_per_batch=cfg.frames_per_batch,
-                                  total_frames=max(remaining, cfg.frames_per_batch),
-                                  auto_register_policy_transforms=False)
+            collector = Collector(
+                self.env,
+                self.policy,
+                frames_per_batch=cfg.frames_per_batch,
+                total_frames=max(remaining, cfg.frames_per_batch),
+                auto_register_policy_transforms=False,
+            )
             bar = _progress(cfg, self.frames)
             tick = time.perf_counter()
             try:
@@ -163,8 +175,13 @@ class Trainer:
             row["d"] = d
             row.update({f"share/{i}": float(s) for i, s in enumerate(shares)})
             row.update({f"budget/{i}": float(c) for i, c in enumerate(budgets)})
-            row.update({f"allocator/{k}": v for k, v in self.allocator.diagnostics().items()
-                        if isinstance(v, (int, float))})
+            row.update(
+                {
+                    f"allocator/{k}": v
+                    for k, v in self.allocator.diagnostics().items()
+                    if isinstance(v, (int, float))
+                }
+            )
         diagnostics = self.update(batch, budgets)
         flat = flatten_diagnostics(diagnostics)
         self._watch_multipliers(flat, row)
@@ -178,9 +195,13 @@ class Trainer:
             row["rolled_back"] = 1.0
         row.update(flat)
         row.update(episodes)
-        row.update(J_R=J_R if J_R is not None else math.nan,
-                   J_C=J_C if J_C is not None else math.nan,
-                   iteration=self.iteration_count, frames=self.frames, rollbacks=self.rollbacks)
+        row.update(
+            J_R=J_R if J_R is not None else math.nan,
+            J_C=J_C if J_C is not None else math.nan,
+            iteration=self.iteration_count,
+            frames=self.frames,
+            rollbacks=self.rollbacks,
+        )
         return row
 
     def episode_statistics(self, batch: TensorDictBase) -> dict:
@@ -211,14 +232,19 @@ class Trainer:
     def _watch_multipliers(self, flat: dict, row: dict) -> None:
         """Flag multipliers pinned at their cap: the constraint cannot be met at this budget."""
         cap = self.config.lagrangian_max
-        pinned = [k for k, v in flat.items()
-                  if "lagrange_multiplier" in k and math.isfinite(v) and v >= cap * (1 - 1e-6)]
+        pinned = [
+            k
+            for k, v in flat.items()
+            if "lagrange_multiplier" in k and math.isfinite(v) and v >= cap * (1 - 1e-6)
+        ]
         row["lambda_at_cap"] = float(len(pinned))
         if pinned and not self._warned_cap:
             self._warned_cap = True
-            warnings.warn(f"Lagrange multipliers reached --lagrangian-max={cap} ({pinned}); the "
-                          "cost limit may be unreachable, or the multiplier step too large.",
-                          stacklevel=2)
+            warnings.warn(
+                f"Lagrange multipliers reached --lagrangian-max={cap} ({pinned}); the "
+                "cost limit may be unreachable, or the multiplier step too large.",
+                stacklevel=2,
+            )
 
     def _parameters(self):
         yield from self.update.parameters()
@@ -233,7 +259,8 @@ class Trainer:
             raise TrainingDiverged(
                 f"{self._consecutive_rollbacks} consecutive updates left non-finite parameters, "
                 f"losses or multipliers; rolled back to the last good state each time and stopped. "
-                f"Last good checkpoint: {self.run_dir / CHECKPOINT}")
+                f"Last good checkpoint: {self.run_dir / CHECKPOINT}"
+            )
 
     # ------------------------------------------------------------ checkpoints
     def _optimizers(self) -> dict[str, list]:
@@ -247,18 +274,26 @@ class Trainer:
     def _state(self) -> dict:
         """Everything needed to continue the run exactly (deep copies)."""
         gen = getattr(self.update, "generator", None)
-        return copy.deepcopy({
-            "update": self.update.state_dict(),
-            "optimizers": {k: [o.state_dict() for o in v] for k, v in self._optimizers().items()},
-            "update_generator": None if gen is None else gen.get_state(),
-            "allocator": None if self.allocator is None else self.allocator.state_dict(),
-            "last_shares": self.last_shares,
-            "estimates": dict(self.estimates),
-            "env_generator": self.env_adapter.rng_state(),
-            "torch_rng": torch.get_rng_state(),
-            "counters": {"iteration": self.iteration_count, "frames": self.frames,
-                         "elapsed": self.elapsed, "rollbacks": self.rollbacks},
-        })
+        return copy.deepcopy(
+            {
+                "update": self.update.state_dict(),
+                "optimizers": {
+                    k: [o.state_dict() for o in v] for k, v in self._optimizers().items()
+                },
+                "update_generator": None if gen is None else gen.get_state(),
+                "allocator": None if self.allocator is None else self.allocator.state_dict(),
+                "last_shares": self.last_shares,
+                "estimates": dict(self.estimates),
+                "env_generator": self.env_adapter.rng_state(),
+                "torch_rng": torch.get_rng_state(),
+                "counters": {
+                    "iteration": self.iteration_count,
+                    "frames": self.frames,
+                    "elapsed": self.elapsed,
+                    "rollbacks": self.rollbacks,
+                },
+            }
+        )
 
     def _restore(self, state: dict) -> None:
         self.update.load_state_dict(state["update"])
@@ -277,8 +312,10 @@ class Trainer:
         """Write the checkpoint atomically (a crash mid-write leaves the previous one intact)."""
         path = self.run_dir / CHECKPOINT
         tmp = path.with_suffix(".tmp")
-        torch.save({"state": self._last_good, "history": self.history,
-                    "config": self.config.to_dict()}, tmp)
+        torch.save(
+            {"state": self._last_good, "history": self.history, "config": self.config.to_dict()},
+            tmp,
+        )
         os.replace(tmp, path)
         return path
 
@@ -291,8 +328,10 @@ class Trainer:
         saved = torch.load(path, weights_only=False)
         method = saved.get("config", {}).get("method")
         if method is not None and method != self.config.method:
-            raise ValueError(f"--init-from: {str(path)!r} is a {method!r} run; this recipe "
-                             f"trains {self.config.method!r}")
+            raise ValueError(
+                f"--init-from: {str(path)!r} is a {method!r} run; this recipe "
+                f"trains {self.config.method!r}"
+            )
         self.update.load_state_dict(saved["state"]["update"])
 
     def _load(self, path: Path) -> None:
@@ -345,8 +384,13 @@ class Trainer:
         if result is not None:
             row = result.row() if hasattr(result, "row") else dict(result)
             (self.run_dir / "eval.json").write_text(json.dumps(row, indent=2) + "\n")
-        summary = {**row, "method": cfg.method, "frames": self.frames,
-                   "train_time_s": round(self.elapsed, 1), "rollbacks": self.rollbacks}
+        summary = {
+            **row,
+            "method": cfg.method,
+            "frames": self.frames,
+            "train_time_s": round(self.elapsed, 1),
+            "rollbacks": self.rollbacks,
+        }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         self.plot(result)
         return result
@@ -362,19 +406,25 @@ class Trainer:
             return
         rows = [r for r in self.history if "episode/reward" in r]
         if rows:
-            curve = {"frames": [r["frames"] for r in rows],
-                     "reward": [r["episode/reward"] for r in rows],
-                     "cost": [r["episode/cost"] for r in rows]}
-            plotting.plot_training_curves({self.config.method: curve},
-                                          self.run_dir / "training_curves.png")
+            curve = {
+                "frames": [r["frames"] for r in rows],
+                "reward": [r["episode/reward"] for r in rows],
+                "cost": [r["episode/cost"] for r in rows],
+            }
+            plotting.plot_training_curves(
+                {self.config.method: curve}, self.run_dir / "training_curves.png"
+            )
         alloc = [r for r in self.history if "share/0" in r]
         if alloc:
             n = len([k for k in alloc[0] if k.startswith("share/")])
-            history = {"frames": [r["frames"] for r in alloc],
-                       "shares": [[r[f"share/{i}"] for i in range(n)] for r in alloc]}
+            history = {
+                "frames": [r["frames"] for r in alloc],
+                "shares": [[r[f"share/{i}"] for i in range(n)] for r in alloc],
+            }
             if f"agents/lagrange_multiplier/{n - 1}" in alloc[0]:
-                history["lambdas"] = [[r[f"agents/lagrange_multiplier/{i}"] for i in range(n)]
-                                      for r in alloc]
+                history["lambdas"] = [
+                    [r[f"agents/lagrange_multiplier/{i}"] for i in range(n)] for r in alloc
+                ]
             plotting.plot_allocation(history, self.run_dir / "allocation.png")
         if result is not None:
             self.env_adapter.plot_evaluation(result, self.run_dir / "trajectories.png")
@@ -399,8 +449,13 @@ def _progress(config: TrainConfig, initial: int):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=config.total_frames, initial=initial, unit="frames", dynamic_ncols=True,
-                desc=f"{config.method} {config.scene}")
+    return tqdm(
+        total=config.total_frames,
+        initial=initial,
+        unit="frames",
+        dynamic_ncols=True,
+        desc=f"{config.method} {config.scene}",
+    )
 
 
 def _postfix(row: dict) -> str:
