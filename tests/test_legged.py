@@ -404,3 +404,11 @@ def test_unstable_legged_simulation_is_restored_flagged_and_spares_the_others(ad
         td, root = env.step_and_maybe_reset(root.set(("agents", "action"), torch.zeros(3, 2, 3)))
         assert not td["next", "physics_failure"].any()
         assert torch.isfinite(td["next", "agents", "observation"]).all()
+
+
+def test_training_logs_the_fall_rate_of_finished_episodes():
+    from torchrl_collab.training.adapters import TransportEnvAdapter
+
+    env = make_env(OPEN, num_envs=2, seed=0, robot="go2", num_threads=1, max_steps=3)
+    stats = TransportEnvAdapter(env).episode_statistics(env.rollout(3, break_when_any_done=False))
+    assert stats["episodes"] == 2.0 and stats["episode/fell"] == 0.0

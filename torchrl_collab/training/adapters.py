@@ -109,7 +109,7 @@ class TransportEnvAdapter(EnvAdapter):
         episode = batch.get(("next", "episode"))[done]
         for key in ("reward", "cost", "duration_s", "straightness"):
             out[f"episode/{key}"] = episode.get(key).float().mean().item()
-        for key in ("arrived", "collided", "physics_failure"):
+        for key in ("arrived", "collided", "fell", "physics_failure"):
             out[f"episode/{key}"] = episode.get(key).float().mean().item()
         return out
 
