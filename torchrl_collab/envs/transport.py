@@ -54,7 +54,10 @@ ROBOT_FEATURES = (
 
 
 class TransportEnv(EnvBase):
-    """A team of planar robots carrying a rigid payload to a destination, ``num_envs`` at once.
+    """A team of robots carrying a rigid payload to a destination, ``num_envs`` at once.
+
+    The robots are planar velocity bases (``robot="planar"``) or Go2 quadrupeds on legs
+    (``robot="go2"``); the keys below mean the same for both.
 
     The robots (group ``"agents"``) track body-frame velocity commands through a
     :class:`~torchrl_collab.envs.controllers.LowLevelController`; the payload
