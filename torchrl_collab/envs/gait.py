@@ -1,22 +1,26 @@
 """``Go2GaitController``: a model-based trot that tracks body-frame ``(vx, vy, yaw rate)``.
 
-Every ``decimation`` physics substeps (50 Hz at the default 5 ms timestep) the controller
-computes, in torch and for every leg of every robot of every env at once:
+Every ``decimation`` physics substeps (100 Hz at the defaults: 2 substeps of 5 ms) the
+controller computes, in torch and for every leg of every robot of every env at once:
 
-1. the gait clock: a phase ``phi`` advancing by ``dt / period``; diagonal legs (FL+RR,
+1. the command the gait executes: ``(c - offset) / gain`` per axis, the inverse of the
+   trot's measured open-loop map (``calibration_gain``, ``calibration_offset``), plus a
+   slow integral of the error of the low-passed measured velocity;
+2. the gait clock: a phase ``phi`` advancing by ``dt / period``; diagonal legs (FL+RR,
    FR+RL) share a phase, half a period apart (a trot), each in stance for ``duty`` of
    the period;
-2. each foot's target in the trunk's heading frame (yaw only, gravity-levelled):
-   a stance foot stays where it touched down, moving under the trunk at the commanded
-   velocity, ``p = p_touchdown - v_foot * t``, with ``v_foot = (vx, vy) + omega x r``
-   at the foot's nominal position ``r``; a swing foot travels from lift-off to the
-   Raibert point ``r + v_foot T_stance / 2 + k (v_measured - v_foot)`` on a smooth
-   path (``s - sin(2 pi s) / 2 pi``) lifted by ``swing_height sin(pi s)``; its height is
-   the stance height under the trunk, so the trunk is held level and at ``height``;
-3. analytic leg IK (:func:`~torchrl_collab.envs.go2.leg_ik`) to joint angles, written to
+3. each foot's target in the trunk frame: a stance foot stays where it touched down,
+   moving under the trunk at the executed velocity, ``p = p_touchdown - v_foot * t``,
+   with ``v_foot = (vx, vy) + omega x r`` at the foot's nominal position ``r`` (under the
+   robot's centre of mass), and turned by ``-heading_gain * (psi_ref - psi)`` about the
+   trunk centre (a heading servo on the integrated yaw-rate command); a swing foot
+   travels from lift-off to the Raibert point ``r + v_foot T_stance / 2 + k (v_measured -
+   v_foot)`` on a smooth path (``s - sin(2 pi s) / 2 pi``) lifted by
+   ``swing_height sin(pi s)``; feet sit ``height`` under the trunk (plus an integral of
+   the height error against the legs' sag), and stiff stance legs hold the trunk level;
+4. analytic leg IK (:func:`~torchrl_collab.envs.go2.leg_ik`) to joint angles, written to
    MuJoCo position actuators (joint PD, ``kp``/``kd``, the Go2's torque limits), which
-   MuJoCo applies at every substep in C; an integral of the height error extends the
-   legs against their sag under load.
+   MuJoCo applies at every substep in C.
 
 The clock carries over from one control step to the next, so the inner rate does not have
 to divide the env's control step. No per-env Python runs: one torch evaluation per tick
