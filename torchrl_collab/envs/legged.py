@@ -28,7 +28,7 @@ import math
 import torch
 
 from torchrl_collab.envs.go2 import GO2, Go2Spec, add_go2, joint_names, leg_ik
-from torchrl_collab.envs.team import OBSTACLE_BIT, TEAM_BIT, TeamSpec, _payload_segments
+from torchrl_collab.envs.team import OBSTACLE_BIT, TEAM_BIT, TeamSpec, add_payload_geometry
 
 FLOOR_BIT = 4
 #: Walking height of the trunk centre, m (the gait's nominal stance height).
@@ -201,42 +201,7 @@ class LeggedTeamModel:
             ROD_OFFSET - PLATFORM_OFFSET,
         )
         payload = first_platform.add("body", name="payload", pos=list(self._payload_offset))
-        segments = _payload_segments(anchors)
-        rod_mass = team.payload_mass / max(len(segments), 1)
-        for k, (a, b) in enumerate(segments):
-            payload.add(
-                "geom",
-                name=f"payload_rod{k}",
-                type="capsule",
-                size=[team.payload_radius],
-                fromto=[a[0], a[1], 0, b[0], b[1], 0],
-                mass=rod_mass,
-                contype=TEAM_BIT,
-                conaffinity=OBSTACLE_BIT,
-                rgba=[0.85, 0.6, 0.1, 1],
-            )
-            centre, length = (a + b) / 2, float(math.dist(a, b))
-            yaw = math.atan2(b[1] - a[1], b[0] - a[0])
-            pad = team.payload_radius + 0.02
-            payload.add(
-                "site",
-                name=f"payload_point{k}",
-                type="box",
-                size=[length / 2 + pad, pad, pad],
-                pos=[centre[0], centre[1], 0],
-                euler=[0, 0, yaw],
-                rgba=[1, 0, 0, 0.1],
-            )
-        if not segments:
-            payload.add(
-                "geom",
-                name="payload_rod0",
-                type="sphere",
-                size=[team.payload_radius],
-                mass=team.payload_mass,
-                contype=0,
-                conaffinity=0,
-            )
+        add_payload_geometry(payload, team)
         for i in range(1, team.n_robots):
             # the weld's reference pose is the one of qpos0 (all yaws zero, rod on the anchors)
             root.equality.add(

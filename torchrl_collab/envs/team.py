@@ -176,6 +176,22 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
         direction[axis] = 1.0
         payload.add("joint", name=f"payload_{joint}", type=kind, axis=direction)
     anchors = team.anchors()
+    add_payload_geometry(payload, team)
+    for i, anchor in enumerate(anchors):
+        payload.add("site", name=f"payload_anchor{i}", pos=[anchor[0], anchor[1], 0], size=[0.02])
+        root.equality.add(
+            "connect",
+            name=f"platform{i}",
+            site1=f"payload_anchor{i}",
+            site2=f"robot{i}_centre",
+            solref=[0.02, 1],
+        )
+
+
+def add_payload_geometry(payload, team: TeamSpec) -> None:
+    """The payload's rods (capsules between neighbouring anchors, colliding with obstacles),
+    a collision-point site over each, or a small puck for a single robot."""
+    anchors = team.anchors()
     segments = _payload_segments(anchors)
     rod_mass = team.payload_mass / max(len(segments), 1)
     for k, (a, b) in enumerate(segments):
@@ -214,15 +230,6 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
             mass=team.payload_mass,
             contype=0,
             conaffinity=0,
-        )
-    for i, anchor in enumerate(anchors):
-        payload.add("site", name=f"payload_anchor{i}", pos=[anchor[0], anchor[1], 0], size=[0.02])
-        root.equality.add(
-            "connect",
-            name=f"platform{i}",
-            site1=f"payload_anchor{i}",
-            site2=f"robot{i}_centre",
-            solref=[0.02, 1],
         )
 
 
