@@ -194,6 +194,24 @@ def test_touching_an_obstacle_counts_for_any_team_part():
     assert not td["agents", "fell"].any()
 
 
+def test_only_the_feet_touch_the_floor():
+    # MuJoCo pairs two geoms when (contype1 & conaffinity2) | (contype2 & conaffinity1)
+    model = legged(num_envs=1).mj_model
+    floor = model.geom("ground").id
+    touches = {
+        model.geom(g).name
+        for g in range(model.ngeom)
+        if g != floor
+        and model.geom_bodyid[g] != 0
+        and (
+            model.geom_contype[g] & model.geom_conaffinity[floor]
+            or model.geom_contype[floor] & model.geom_conaffinity[g]
+        )
+    }
+    feet = {f"robot{i}_{leg}_foot" for i in range(2) for leg in ("FL", "FR", "RL", "RR")}
+    assert touches == feet
+
+
 # ------------------------------------------------------------------ env contract
 def test_legged_env_specs_and_keys_match_the_planar_team():
     legs = make_env("gate", num_envs=3, seed=0, robot="go2", num_threads=1)

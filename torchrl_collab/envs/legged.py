@@ -141,8 +141,9 @@ class LeggedTeamModel:
             name="ground",
             type="plane",
             size=[0, 0, 0.05],
+            # only geoms with FLOOR_BIT in their affinity (the feet) touch the floor
             contype=FLOOR_BIT,
-            conaffinity=TEAM_BIT,
+            conaffinity=0,
             friction=[0.9, 0.02, 0.01],
             rgba=[0.92, 0.92, 0.92, 1],
         )
