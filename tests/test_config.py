@@ -29,13 +29,29 @@ def test_default_init_log_std_reproduces_the_previous_initialisation(gate_env, m
         before, _ = make_mappo_modules(gate_env, num_cells=(16,))
     else:
         before = make_agent_actors(gate_env, num_cells=(16,))
-    torch.manual_seed(3)
-    after, _ = build_policy_and_update(TrainConfig(method=method, hidden=(16,)), gate_env)
+    after, _ = build_policy_and_update(TrainConfig(method=method, hidden=(16,), seed=3), gate_env)
     expected, got = _state(before), _state(after)
     assert expected.keys() == got.keys()
     for key in expected:
         assert torch.equal(expected[key], got[key]), key
     assert TrainConfig().init_log_std == math.log(0.5)
+
+
+@pytest.mark.parametrize("method", ["safe_happo", "mappo"])
+def test_seed_sets_the_initial_networks(gate_env, method):
+    def build(seed):
+        torch.rand(7)  # whatever ran before must not matter
+        policy, update = build_policy_and_update(
+            TrainConfig(method=method, hidden=(16,), seed=seed), gate_env
+        )
+        return _state(update)
+
+    first, again, other = build(5), build(5), build(6)
+    assert first.keys() == again.keys() == other.keys()
+    for key in first:
+        assert torch.equal(first[key], again[key]), key
+    weights = [k for k in first if k.endswith("weight")]
+    assert weights and not all(torch.equal(first[k], other[k]) for k in weights)
 
 
 @pytest.mark.parametrize("method", ["safe_happo", "mappo"])

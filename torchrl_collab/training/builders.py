@@ -158,7 +158,14 @@ def build_worker_envs(config: TrainConfig, *, start_iteration: int = 0) -> list[
 
 def build_policy_and_update(config: TrainConfig, env):
     """The method's policy (what acts in the env) and its update (what trains it), on
-    ``config.device`` (the update holds the policy, the critics and their optimisers)."""
+    ``config.device`` (the update holds the policy, the critics and their optimisers).
+
+    Seeds torch's global generator with ``config.seed`` first: the networks' initial
+    weights and the actions the policy samples during collection (it draws from that
+    generator) then follow ``--seed``, so two runs of a recipe with the same seed start
+    from the same networks. A resumed run restores the generator from its checkpoint.
+    """
+    torch.manual_seed(config.seed)
     policy, update = _build_policy_and_update(config, env)
     if torch.device(config.device) != torch.device("cpu"):
         update.to(config.device)  # the policy, critics, normalisers and multipliers with it
