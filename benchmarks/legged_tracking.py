@@ -19,7 +19,8 @@ achieved minus commanded.
    - ``team_disagree`` (reported, no target): independent random commands, which a rigid
      rod cannot allow.
    Errors are given over all steps and in steady state (the step right after a command
-   change left out).
+   change left out), and by the number of control steps since the last change (where the
+   RMS comes from: the transient of a command jump or the steady state).
 3. **Falls** in ``--episodes`` random-command team episodes of 200 steps (rod-consistent
    commands, the kind drawn per segment), and in ``--disagree-episodes`` with
    disagreeing commands.
@@ -155,6 +156,11 @@ class Commands:
         return stacked[torch.arange(self.B), self.kind], changed
 
 
+#: Buckets of the error by control steps since the last command change: 0, 1, ..., and
+#: the last for every later step.
+AGE_BUCKETS = 6
+
+
 def rms_run(kind: str, *, num_envs: int, steps: int, seed: int, threads: int) -> dict:
     team = TeamSpec(n_robots=1) if kind == "single" else TeamSpec()
     env = TransportEnv(
@@ -169,15 +175,24 @@ def rms_run(kind: str, *, num_envs: int, steps: int, seed: int, threads: int) ->
     tracker = Tracker(env)
     bounds = torch.as_tensor(team.robot.command_bounds, dtype=torch.float32)
     source = Commands((kind,), num_envs, env.n_agents, bounds, torch.Generator().manual_seed(seed))
-    errors, steady, falls = [], [], 0
+    errors, steady, ages, falls = [], [], [], 0
+    age = torch.zeros(num_envs, dtype=torch.long)  # control steps since the command changed
     for _ in range(steps):
         command, changed = source.next(*tracker.state())
+        age = torch.where(changed, 0, age + 1)
         achieved, fell, _ = tracker.step(command)
         err = achieved - command
         errors.append(err.reshape(-1, 3))
         steady.append(err[~changed].reshape(-1, 3))
+        ages.append(age[:, None].expand(-1, env.n_agents).reshape(-1))
         falls += int(fell.any(-1).sum())
-    errors, steady = torch.cat(errors), torch.cat(steady)
+    errors, steady, ages = torch.cat(errors), torch.cat(steady), torch.cat(ages)
+    # the error k control steps after a change (k = 0 the step of the change; the last
+    # bucket holds every later step): where the RMS comes from
+    by_age = [
+        errors[(ages == k) if k < AGE_BUCKETS - 1 else (ages >= k)].pow(2).mean(0).sqrt().tolist()
+        for k in range(AGE_BUCKETS)
+    ]
     rms = errors.pow(2).mean(0).sqrt().tolist()
     rms_steady = steady.pow(2).mean(0).sqrt().tolist()
     return {
@@ -191,6 +206,7 @@ def rms_run(kind: str, *, num_envs: int, steps: int, seed: int, threads: int) ->
         "steady_rms_vx": rms_steady[0],
         "steady_rms_vy": rms_steady[1],
         "steady_rms_yaw_rate": rms_steady[2],
+        "rms_by_steps_since_change": by_age,
     }
 
 
@@ -402,6 +418,11 @@ def main() -> None:
             f"falls {row['falls']}",
             flush=True,
         )
+        ages = ", ".join(
+            f"{k}{'+' if k == AGE_BUCKETS - 1 else ''}: " + "/".join(f"{v:.2f}" for v in rms)
+            for k, rms in enumerate(row["rms_by_steps_since_change"])
+        )
+        print(f"{'':>20}  by steps since the change (vx/vy/yaw rate): {ages}", flush=True)
     for kind, episodes in (("consistent", args.episodes), ("disagree", args.disagree_episodes)):
         if episodes:
             row = fall_episodes(
