@@ -58,8 +58,8 @@ def make(backend: str, workers: int, threads: int, args, total_frames: int):
     start = time.perf_counter()
     trainer.collector = trainer.make_collector(total_frames)
     batches = iter(trainer.collector)
-    trainer._sync_weights()
-    batch = trainer._next_batch(batches)
+    trainer.sync_weights()
+    batch = trainer.next_batch(batches)
     assert batch.batch_size == torch.Size([args.envs, args.steps]), batch.batch_size
     return trainer, batches, time.perf_counter() - start
 
@@ -90,8 +90,8 @@ def main(argv=None):
     for r in range(args.rounds):
         for name, (trainer, batches, _) in runs.items():
             start = time.perf_counter()
-            syncs[name].append(trainer._sync_weights())
-            trainer._next_batch(batches)
+            syncs[name].append(trainer.sync_weights())
+            trainer.next_batch(batches)
             times[name].append(time.perf_counter() - start)
         print(f"round {r + 1}/{args.rounds} done", flush=True)
     frames = args.envs * args.steps

@@ -5,6 +5,8 @@ stepped beside copies that differ in one choice the env makes:
 
 - ``no-midphase``: MuJoCo's midphase (bounding-volume trees per body) switched off, so
   every body pair the broad phase keeps is tested geom by geom (bounding spheres first);
+- ``sparse-jacobian``: the constraint Jacobian sparse (MuJoCo picks dense under 60 dofs);
+- ``tolerance-1e-5``: the solver's tolerance 1e-5 instead of 1e-8;
 - ``floor-all`` (legged team only): the floor touching every team geom, not only the
   feet (the legged team's floor affinity before the fix that made it match its docs).
 
@@ -37,6 +39,12 @@ def variants(model, robot: str) -> dict:
     no_midphase = copy.deepcopy(model)
     no_midphase.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
     out["no-midphase"] = no_midphase
+    sparse = copy.deepcopy(model)
+    sparse.opt.jacobian = int(mujoco.mjtJacobian.mjJAC_SPARSE)
+    out["sparse-jacobian"] = sparse
+    loose = copy.deepcopy(model)
+    loose.opt.tolerance = 1e-5
+    out["tolerance-1e-5"] = loose
     if robot != "planar":
         floor_all = copy.deepcopy(model)
         floor_all.geom_conaffinity[model.geom("ground").id] = 1  # TEAM_BIT

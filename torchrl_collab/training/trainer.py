@@ -172,8 +172,8 @@ class Trainer:
                 batches = iter(collector)
                 tick = time.perf_counter()
                 while True:
-                    sync_s = self._sync_weights()  # the workers collect with the current policy
-                    batch = self._next_batch(batches)
+                    sync_s = self.sync_weights()  # the workers collect with the current policy
+                    batch = self.next_batch(batches)
                     if batch is None:
                         break
                     collected = time.perf_counter()
@@ -283,13 +283,17 @@ class Trainer:
 
     def _cpu_policy(self):
         """The policy the workers collect with: the policy itself on the CPU, else a CPU copy
-        that :meth:`_sync_weights` refreshes (only CPU tensors go through the weight sync)."""
+        that :meth:`sync_weights` refreshes (only CPU tensors go through the weight sync)."""
         if torch.device(self.config.device).type == "cpu":
             return self.policy
         return copy.deepcopy(self.policy).to("cpu")
 
-    def _sync_weights(self) -> float:
+    def sync_weights(self) -> float:
         """Send the policy's weights to the workers through TorchRL's weight sync; seconds.
+
+        With :meth:`make_collector` and :meth:`next_batch`, this is what :meth:`train`
+        runs before each batch; public so that a loop of one's own (or
+        ``benchmarks/collector_backends.py``) can drive collection a batch at a time.
 
         A worker process found dead first, or an error of the sync, is a :class:`CollectorFailed`
         (a dead process would otherwise leave the sync waiting for its acknowledgement)."""
@@ -308,7 +312,7 @@ class Trainer:
             raise CollectorFailed(self._collector_failure(err)) from err
         return time.perf_counter() - start
 
-    def _next_batch(self, batches) -> TensorDictBase | None:
+    def next_batch(self, batches) -> TensorDictBase | None:
         """The next batch in the direct backend's layout ``[num_envs, rollout_steps]`` on
         ``config.device``; ``None`` when the collector is done. A collection error becomes
         :class:`CollectorFailed`."""
