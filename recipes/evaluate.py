@@ -46,32 +46,13 @@ import torch
 
 from torchrl_collab.envs import SCENE_FAMILIES, SCENES
 from torchrl_collab.evaluation import evaluate
-from torchrl_collab.training import (
-    TrainConfig,
-    build_env,
-    build_policy_and_update,
-    sensing_kwargs,
-)
+from torchrl_collab.training import TrainConfig, load_checkpoint_policy, sensing_kwargs
 from torchrl_collab.training.config import ROBOT_NAMES
 
 
 def load_policy(checkpoint: str | Path):
     """The policy of a recipe checkpoint and the config it was trained with."""
-    saved = torch.load(checkpoint, weights_only=False)
-    known = {f for f in TrainConfig.__dataclass_fields__}
-    values = {k: v for k, v in saved["config"].items() if k in known}
-    config = TrainConfig(
-        **{
-            **values,
-            "resume": "",
-            "run_dir": "",
-            "init_from": "",
-        }
-    )
-    env = build_env(config, num_envs=1)
-    policy, update = build_policy_and_update(config, env)
-    update.load_state_dict(saved["state"]["update"])
-    return policy, config
+    return load_checkpoint_policy(checkpoint)
 
 
 def main(argv=None):

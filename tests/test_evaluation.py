@@ -73,9 +73,16 @@ def test_row_json_has_the_table_keys(tmp_path):
         "reached_rate",
         "fell_rate",
         "robot",
+        "eval_seed",
+        "outcomes",
     }
     assert row["trials"] == 3 and row["scene"] == "gate" and row["time_s"] == pytest.approx(35.0)
-    assert row["robot"] == "planar" and row["fell_rate"] == 0.0
+    assert row["robot"] == "planar" and row["fell_rate"] == 0.0 and row["eval_seed"] == 1
+    # per trial, batched from the result's tensors; the aggregates follow from them
+    outcomes = row["outcomes"]
+    assert set(outcomes) == {"collided", "arrived", "straightness", "time_s"}
+    assert outcomes["arrived"] == [False] * 3 and outcomes["time_s"] == [35.0] * 3
+    assert "outcomes" not in result.row()  # the printed row stays short
 
 
 def test_bad_trials():

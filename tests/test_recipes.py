@@ -99,11 +99,15 @@ def test_bad_flags_exit_with_a_clear_message(capsys, load_recipe):
 
 def test_compare_writes_table_and_figure(tmp_path, load_recipe):
     rows = load_recipe("compare").main(
-        ["--methods", "safe_happo", "happo", "--out-dir", str(tmp_path)] + TINY
+        ["--methods", "safe_happo", "happo", "--out-dir", str(tmp_path), "--bootstrap-reps", "50"]
+        + TINY
     )
     assert set(rows) == {"safe_happo", "happo"}
-    assert (tmp_path / "table2.md").read_text().count("\n") == 4
-    assert set(json.loads((tmp_path / "table2.json").read_text())) == {"safe_happo", "happo"}
+    markdown = (tmp_path / "table2.md").read_text()
+    assert markdown.count("| HAPPO | 1 x 2 |") == 1 and "| HAPPO | 0 |" in markdown  # + per seed
+    table = json.loads((tmp_path / "table2.json").read_text())
+    assert set(table["methods"]) == {"safe_happo", "happo"}
+    assert set(table["methods"]["happo"]["arrival_rate"]) == {"estimate", "ci_low", "ci_high"}
 
 
 def _iterations(run: Path):

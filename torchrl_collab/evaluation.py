@@ -17,6 +17,13 @@ action (its mean). Definitions, following Section V-C of the paper:
 - ``fell_rate`` (legged teams): % of trials that ended because a robot fell; such
   a trial does not arrive.
 
+Per trial (:meth:`EvaluationResult.outcomes`, saved in the JSON row under
+``"outcomes"`` by :meth:`EvaluationResult.save` and by the recipes' ``summary.json``):
+``collided``, ``arrived`` (the success above), ``straightness`` (of every trial, arrived
+or not: the aggregate above averages it over the arrived ones) and ``time_s``, one
+entry per trial in trial order. Trial ``i`` of two evaluations with the same ``seed``
+starts from the same initial state, so two policies can be compared pair by pair.
+
 With ``contacts=True`` the result also holds the contact atlas
 (:class:`~torchrl_collab.contact_atlas.ContactAtlas`): every collision of every
 trial, by team part, obstacle, place and step.
@@ -48,7 +55,8 @@ class EvaluationResult:
     ``obstacle_layout`` the movable obstacles of each trial (``None`` if the
     scene has none), ``obstacles`` every obstacle as each trial simulated it,
     ``contacts`` the contact atlas (``None`` unless ``evaluate(..., contacts=True)``),
-    ``scene_spec`` the scene itself (a variant or a family, not only a name).
+    ``scene_spec`` the scene itself (a variant or a family, not only a name),
+    ``seed`` the seed of the initial positions.
     """
 
     scene: str
@@ -70,11 +78,12 @@ class EvaluationResult:
     obstacles: ObstacleGeometry | None = field(default=None, repr=False)
     contacts: ContactAtlas | None = field(default=None, repr=False)
     scene_spec: TransportScene | None = field(default=None, repr=False)
+    seed: int | None = None
 
     def row(self) -> dict:
         """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
         ``trials``, ``scene``, ``robot``, ``fell_rate`` (and ``reached_rate``: arrivals,
-        collided or not)."""
+        collided or not), and ``eval_seed``, the seed of the initial positions."""
         keys = (
             "collision_rate",
             "arrival_rate",
@@ -86,10 +95,46 @@ class EvaluationResult:
             "scene",
             "robot",
         )
-        return {
+        row = {
             k: (None if isinstance(v, float) and math.isnan(v) else v)
             for k, v in asdict(self).items()
             if k in keys
+        }
+        row["eval_seed"] = self.seed
+        return row
+
+    def outcomes(self) -> dict[str, list]:
+        """What each trial did, as JSON lists in trial order: ``collided`` and ``arrived``
+        (bools; ``arrived`` is the success of :attr:`arrival_rate`), ``straightness`` and
+        ``time_s`` (floats, 4 decimals; ``straightness`` of every trial, arrived or not).
+
+        The aggregates follow from them: ``collision_rate = 100 mean(collided)``,
+        ``arrival_rate = 100 mean(arrived)``, ``time_s = mean(time_s)`` and
+        ``straightness = mean(straightness[arrived])``.
+
+        Examples:
+            >>> import torch
+            >>> result = EvaluationResult(
+            ...     "gate", 2, 50.0, 50.0, 0.9, 20.0, 50.0,
+            ...     collided=torch.tensor([True, False]), arrived=torch.tensor([False, True]),
+            ...     trial_straightness=torch.tensor([0.5, 0.9]),
+            ...     trial_time_s=torch.tensor([35.0, 5.0]),
+            ...     payload_paths=torch.zeros(2, 1, 2), robot_paths=torch.zeros(2, 1, 2, 2))
+            >>> out = result.outcomes()
+            >>> out["collided"], out["arrived"]
+            ([True, False], [False, True])
+            >>> out["straightness"], out["time_s"]
+            ([0.5, 0.9], [35.0, 5.0])
+        """
+
+        def rounded(values: torch.Tensor) -> list[float]:
+            return values.double().round(decimals=4).tolist()  # one batched conversion
+
+        return {
+            "collided": self.collided.bool().tolist(),
+            "arrived": self.arrived.bool().tolist(),
+            "straightness": rounded(self.trial_straightness),
+            "time_s": rounded(self.trial_time_s),
         }
 
     def markdown(self, method: str = "") -> str:
@@ -109,7 +154,9 @@ class EvaluationResult:
         return columns + "\n" + "|---" * (columns.count("|") - 1) + "|"
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.row(), indent=2) + "\n")
+        """Write :meth:`row` with the per-trial :meth:`outcomes` under ``"outcomes"``."""
+        row = {**self.row(), "outcomes": self.outcomes()}
+        Path(path).write_text(json.dumps(row, indent=2) + "\n")
 
 
 def evaluate(
@@ -205,6 +252,7 @@ def evaluate(
         obstacle_layout=layout,
         obstacles=obstacles,
         scene_spec=base.scene,
+        seed=seed,
         contacts=ContactAtlas.from_rollout(
             nxt, last_step=first, geometry=obstacles, control_dt=base.control_dt
         )

@@ -48,7 +48,9 @@ def plot_training_curves(
     """Mean episode reward (left) and cost (right) against frames, one line per method.
 
     Args:
-        curves: ``{method: {"frames": [...], "reward": [...], "cost": [...]}}``.
+        curves: ``{method: {"frames": [...], "reward": [...], "cost": [...]}}``; with
+            ``"reward_low"`` / ``"reward_high"`` (and ``"cost_low"`` / ``"cost_high"``) the
+            band between them is shaded (e.g. an interval over training seeds).
         path: the PNG to write.
 
     Examples:
@@ -62,8 +64,17 @@ def plot_training_curves(
     fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(10, 3.8))
     for method, curve in curves.items():
         frames = list(curve["frames"])
-        ax_r.plot(frames, list(curve["reward"]), label=method)
-        ax_c.plot(frames, list(curve["cost"]), label=method)
+        for ax, key in ((ax_r, "reward"), (ax_c, "cost")):
+            (line,) = ax.plot(frames, list(curve[key]), label=method)
+            if f"{key}_low" in curve and f"{key}_high" in curve:
+                ax.fill_between(
+                    frames,
+                    list(curve[f"{key}_low"]),
+                    list(curve[f"{key}_high"]),
+                    color=line.get_color(),
+                    alpha=0.2,
+                    linewidth=0,
+                )
     ax_r.set(xlabel="frames", ylabel="mean episode reward", title="reward")
     ax_c.set(xlabel="frames", ylabel="mean episode cost", title="cost")
     for ax in (ax_r, ax_c):

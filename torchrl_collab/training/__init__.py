@@ -10,6 +10,7 @@ from torchrl_collab.training.builders import (
     build_policy_and_update,
     build_scene,
     build_worker_envs,
+    load_checkpoint_policy,
     sensing_kwargs,
     worker_seed,
 )
@@ -53,6 +54,7 @@ __all__ = [
     "build_worker_envs",
     "check_ray_address",
     "flatten_diagnostics",
+    "load_checkpoint_policy",
     "parse_config",
     "train_method",
     "worker_seed",

@@ -65,7 +65,8 @@ class EnvAdapter:
 
         The result is an object with a ``row()`` method returning a JSON-able dict
         (as :class:`~torchrl_collab.evaluation.EvaluationResult`) or such a dict;
-        the Trainer saves it as ``eval.json`` and in ``summary.json``.
+        the Trainer saves it as ``eval.json`` and in ``summary.json``, with the result's
+        per-trial ``outcomes()`` under ``"outcomes"`` when it has that method.
         """
         return None
 

@@ -8,6 +8,7 @@ way, and a checkpoint can be turned back into a policy from its saved config alo
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -243,3 +244,16 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         cost_weight=config.cost_weight,
         seed=config.seed,
     )
+
+
+def load_checkpoint_policy(checkpoint: str | Path):
+    """The policy of a recipe's ``checkpoint.pt`` and the :class:`TrainConfig` it was trained
+    with (the saved config's fields that this version knows; the run's paths cleared)."""
+    saved = torch.load(checkpoint, weights_only=False, map_location="cpu")
+    known = {f for f in TrainConfig.__dataclass_fields__}
+    values = {k: v for k, v in saved["config"].items() if k in known}
+    config = TrainConfig(**{**values, "resume": "", "run_dir": "", "init_from": ""})
+    env = build_env(config, num_envs=1)
+    policy, update = build_policy_and_update(config, env)
+    update.load_state_dict(saved["state"]["update"])
+    return policy, config

@@ -574,6 +574,8 @@ class Trainer:
         row = {}
         if result is not None:
             row = result.row() if hasattr(result, "row") else dict(result)
+            if hasattr(result, "outcomes"):  # per trial, for intervals over seeds x trials
+                row["outcomes"] = result.outcomes()
             (self.run_dir / "eval.json").write_text(json.dumps(row, indent=2) + "\n")
         summary = {
             **row,
