@@ -44,7 +44,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_collab.envs import SCENE_FAMILIES, SCENES
+from torchrl_collab.envs import SCENE_FAMILIES, SCENES, make_team
 from torchrl_collab.evaluation import evaluate
 from torchrl_collab.training import TrainConfig, load_checkpoint_policy, sensing_kwargs
 from torchrl_collab.training.config import ROBOT_NAMES
@@ -156,7 +156,11 @@ def main(argv=None):
         trials=args.trials,
         seed=seed,
         robot=robot,
-        env_kwargs={"num_threads": args.num_threads or None, **sensing_kwargs(config)},
+        env_kwargs={
+            "num_threads": args.num_threads or None,
+            "team": make_team(config.team),  # the team it was trained with
+            **sensing_kwargs(config),
+        },
         contacts=bool(contacts),
     )
     result.save(out)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_collab.envs import make_env
+from torchrl_collab.envs import TEAMS, make_env
 from torchrl_collab.modules import make_agent_actors
 from torchrl_collab.objectives import make_mappo_modules
 from torchrl_collab.training import TrainConfig, build_policy_and_update, parse_config
@@ -104,6 +104,7 @@ NON_DEFAULT = dict(
     init_log_std=-1.0,
     target_kl=0.02,
     tracking="legged",
+    team="hetero",
     range_rays=4,
     randomise_scene=True,
     corridor_width_range=(1.2, 1.4),
@@ -450,6 +451,10 @@ CHECKS = {
     "target_kl": lambda b, v: b("macpo").update.target_kl == v,
     "tracking": lambda b, v: b("safe_happo").env.base_env.controller.lag is not None,
     "robot": lambda b, v: _check_robot(b, v),
+    "team": lambda b, v: (
+        b("safe_happo").env.base_env.team == TEAMS[v]
+        and b("safe_happo").recorded["evaluate"]["env_kwargs"]["team"] == TEAMS[v]
+    ),
     "init_from": lambda b, v: _check_init_from(b, v),
     "range_rays": lambda b, v: (
         b("safe_happo").env.base_env.range_rays == v

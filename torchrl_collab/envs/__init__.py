@@ -22,7 +22,14 @@ from torchrl_collab.envs.scenes import (
     gate_narrow,
     make_scene,
 )
-from torchrl_collab.envs.team import PlanarTeamModel, RobotSpec, TeamSpec
+from torchrl_collab.envs.team import (
+    SLOW_ROBOT,
+    TEAMS,
+    PlanarTeamModel,
+    RobotSpec,
+    TeamSpec,
+    make_team,
+)
 from torchrl_collab.envs.transforms import (
     CollisionCost,
     CostPenalty,
@@ -62,7 +69,9 @@ __all__ = [
     "RobotSpec",
     "SCENES",
     "SCENE_FAMILIES",
+    "SLOW_ROBOT",
     "SceneLayout",
+    "TEAMS",
     "TeamSpec",
     "TransportEnv",
     "TransportScene",
@@ -73,4 +82,5 @@ __all__ = [
     "gate_family",
     "gate_narrow",
     "make_scene",
+    "make_team",
 ]

@@ -91,6 +91,9 @@ LEGGED_TRACKING = TrackingLag(
 class PlanarVelocityController(LowLevelController):
     """Velocity actuators on the body axes with force limits.
 
+    The limits are the robot's own where its :class:`~torchrl_collab.envs.team.RobotSpec`
+    sets them (``max_force``, ``max_torque``: a heterogeneous team), else the ones below.
+
     With a :class:`TrackingLag` (``lag=LEGGED_TRACKING``, ``--tracking legged`` in the
     recipes), the actuators track a lagged, noisy copy of the command instead, so that
     a policy trained on planar bases learns commands that legs can follow.
@@ -132,10 +135,12 @@ class PlanarVelocityController(LowLevelController):
 
     def add_actuators(self, root, body, *, prefix: str, robot) -> None:
         site = f"{prefix}_centre"
+        force = getattr(robot, "max_force", None) or self.max_force
+        torque = getattr(robot, "max_torque", None) or self.max_torque
         for axis, gear, gain, limit in (
-            ("vx", [1, 0, 0, 0, 0, 0], self.linear_gain, self.max_force),
-            ("vy", [0, 1, 0, 0, 0, 0], self.linear_gain, self.max_force),
-            ("yaw_rate", [0, 0, 0, 0, 0, 1], self.yaw_gain, self.max_torque),
+            ("vx", [1, 0, 0, 0, 0, 0], self.linear_gain, force),
+            ("vy", [0, 1, 0, 0, 0, 0], self.linear_gain, force),
+            ("yaw_rate", [0, 0, 0, 0, 0, 1], self.yaw_gain, torque),
         ):
             root.actuator.add(
                 "velocity",

@@ -146,9 +146,9 @@ class LeggedTeamModel:
             friction=[0.9, 0.02, 0.01],
             rgba=[0.92, 0.92, 0.92, 1],
         )
-        team, robot = self.team, self.team.robot
+        team = self.team
         anchors = team.anchors()
-        for i, (ax, ay) in enumerate(anchors):
+        for i, ((ax, ay), robot) in enumerate(zip(anchors, team.robot_specs, strict=True)):
             body = root.worldbody.add(
                 "body", name=f"robot{i}", pos=[float(ax), float(ay), TRUNK_HEIGHT]
             )

@@ -37,7 +37,7 @@ RANGE_HEIGHT = 0.3
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """Footprint and mass of one robot base (defaults: a Unitree Go2 body).
+    """Footprint, mass and limits of one robot base (defaults: a Unitree Go2 body).
 
     Args:
         length: body length along its heading, in m.
@@ -46,6 +46,10 @@ class RobotSpec:
         max_speed: bound of the commanded forward/backward speed ``vx``, m/s.
         max_lateral_speed: bound of the commanded sideways speed ``vy``, m/s.
         max_yaw_rate: bound of the commanded yaw rate, rad/s.
+        max_force: force limit of each linear velocity actuator of the planar base, N
+            (``None``: the controller's, 150 N); with the base's mass it bounds the
+            robot's acceleration, ``a <= max_force / mass`` (its agility).
+        max_torque: torque limit of its yaw actuator, N m (``None``: the controller's, 30).
     """
 
     length: float = 0.70
@@ -54,11 +58,17 @@ class RobotSpec:
     max_speed: float = 1.0
     max_lateral_speed: float = 0.5
     max_yaw_rate: float = 1.5
+    max_force: float | None = None
+    max_torque: float | None = None
 
     def __post_init__(self):
         for name in ("length", "width", "mass", "max_speed", "max_lateral_speed", "max_yaw_rate"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RobotSpec.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_force", "max_torque"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"RobotSpec.{name} must be None or > 0, got {value}")
 
     @property
     def radius(self) -> float:
@@ -73,16 +83,22 @@ class RobotSpec:
 
 @dataclass(frozen=True)
 class TeamSpec:
-    """A team of ``n_robots`` identical robots under one rigid payload.
+    """A team of ``n_robots`` robots under one rigid payload.
 
     With two robots the payload is the paper's rod (``link_length`` between the
     robots' centres, ``payload_radius`` its radius). With more robots the anchors
     are the vertices of a regular polygon of side ``link_length`` and the payload
     is a frame of rods along its edges.
 
+    The robots are alike (``robot``, the paper's team) or each has its own spec
+    (``robots``, one :class:`RobotSpec` per robot in robot order: a heterogeneous team,
+    e.g. :data:`TEAMS` ``["hetero"]``); :attr:`robot_specs` gives one per robot either way.
+
     Args:
-        n_robots: number of robots (>= 1).
-        robot: the robots' :class:`RobotSpec`.
+        n_robots: number of robots (>= 1; default: ``len(robots)``, else 2).
+        robot: the :class:`RobotSpec` of every robot (with ``robots``: the first robot's,
+            filled in).
+        robots: one :class:`RobotSpec` per robot, instead of ``robot``.
         link_length: distance between neighbouring robots' centres, in m.
         payload_radius: radius of the rod(s), in m.
         payload_mass: in kg.
@@ -92,19 +108,53 @@ class TeamSpec:
         [[-0.6, 0.0], [0.6, 0.0]]
         >>> round(TeamSpec().side_by_side_width, 2)  # wider than the 1.5 m gate
         1.51
+        >>> team = TeamSpec(robots=(RobotSpec(), RobotSpec(max_speed=0.6)))
+        >>> team.n_robots, [r.max_speed for r in team.robot_specs]
+        (2, [1.0, 0.6])
     """
 
-    n_robots: int = 2
+    n_robots: int | None = None
     robot: RobotSpec = field(default_factory=RobotSpec)
     link_length: float = 1.2
     payload_radius: float = 0.05
     payload_mass: float = 2.0
+    robots: tuple[RobotSpec, ...] | None = None
 
     def __post_init__(self):
+        if self.robots is not None:
+            robots = tuple(self.robots)
+            if not robots or not all(isinstance(r, RobotSpec) for r in robots):
+                raise ValueError(
+                    f"TeamSpec.robots must be one or more RobotSpec, got {self.robots!r}"
+                )
+            if self.robot not in (RobotSpec(), robots[0]):
+                raise ValueError(
+                    "TeamSpec: give robot (every robot alike) or robots (one per robot), not both"
+                )
+            if self.n_robots is not None and self.n_robots != len(robots):
+                raise ValueError(
+                    f"TeamSpec.n_robots ({self.n_robots}) must equal len(robots) ({len(robots)})"
+                )
+            object.__setattr__(self, "robots", robots)
+            object.__setattr__(self, "robot", robots[0])
+            object.__setattr__(self, "n_robots", len(robots))
+        elif self.n_robots is None:
+            object.__setattr__(self, "n_robots", 2)
         if int(self.n_robots) != self.n_robots or self.n_robots < 1:
             raise ValueError(f"TeamSpec.n_robots must be an integer >= 1, got {self.n_robots}")
         if not self.link_length > 0:
             raise ValueError(f"TeamSpec.link_length must be > 0, got {self.link_length}")
+
+    @property
+    def robot_specs(self) -> tuple[RobotSpec, ...]:
+        """One :class:`RobotSpec` per robot, in robot order."""
+        return self.robots if self.robots is not None else (self.robot,) * self.n_robots
+
+    @property
+    def command_bounds(self) -> np.ndarray:
+        """``[n_robots, 3]``: each robot's (vx, vy, yaw rate) command bounds
+        (:attr:`RobotSpec.command_bounds`)."""
+        return np.stack([r.command_bounds for r in self.robot_specs])
 
     def anchors(self) -> np.ndarray:
         """Robot attachment points in the payload frame, shape ``[n_robots, 2]``."""
@@ -120,15 +170,52 @@ class TeamSpec:
 
     @property
     def side_by_side_width(self) -> float:
-        """Width of a two-robot team moving perpendicular to its rod, headings along the motion."""
-        return self.link_length + self.robot.width
+        """Width of a two-robot team moving perpendicular to its rod, headings along the
+        motion: the link plus half of each end robot's width."""
+        specs = self.robot_specs
+        return self.link_length + (specs[0].width + specs[-1].width) / 2
 
     @property
     def radius(self) -> float:
         """Radius of the disc around the payload centre that holds the whole team."""
-        anchors = self.anchors()
-        reach = float(np.linalg.norm(anchors, axis=-1).max()) + self.robot.radius
-        return max(reach, float(np.linalg.norm(anchors, axis=-1).max()) + self.payload_radius)
+        reach = np.linalg.norm(self.anchors(), axis=-1)
+        robots = max(
+            float(r) + spec.radius for r, spec in zip(reach, self.robot_specs, strict=True)
+        )
+        return max(robots, float(reach.max()) + self.payload_radius)
+
+
+#: The second robot of the ``"hetero"`` team: slower (60 % of the default command
+#: bounds: 0.6 m/s forward, 0.3 m/s sideways, 0.9 rad/s) and less agile (40 % of the
+#: planar actuators' force and torque limits: 60 N, 12 N m, so at most 4 m/s^2 where the
+#: first robot reaches 10 m/s^2); same footprint and mass.
+SLOW_ROBOT = RobotSpec(
+    max_speed=0.6, max_lateral_speed=0.3, max_yaw_rate=0.9, max_force=60.0, max_torque=12.0
+)
+#: Named teams (the recipes' ``--team``): ``"default"``, the paper's two identical robots;
+#: ``"hetero"``, a default first robot and :data:`SLOW_ROBOT` second.
+TEAMS = {
+    "default": TeamSpec(),
+    "hetero": TeamSpec(robots=(RobotSpec(), SLOW_ROBOT)),
+}
+
+
+def make_team(team: str | TeamSpec) -> TeamSpec:
+    """A :data:`TEAMS` entry by name (or a :class:`TeamSpec` as it is).
+
+    Examples:
+        >>> make_team("hetero").robot_specs[1].max_speed
+        0.6
+        >>> make_team("trio")
+        Traceback (most recent call last):
+        ...
+        ValueError: team must be one of ['default', 'hetero'] or a TeamSpec, got 'trio'
+    """
+    if isinstance(team, TeamSpec):
+        return team
+    if team not in TEAMS:
+        raise ValueError(f"team must be one of {list(TEAMS)} or a TeamSpec, got {team!r}")
+    return TEAMS[team]
 
 
 def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
@@ -137,9 +224,8 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
     ``controller`` adds the actuators that track the velocity commands (see
     :mod:`torchrl_collab.envs.controllers`).
     """
-    robot = team.robot
-    half = [robot.length / 2, robot.width / 2, 0.05]
-    for i in range(team.n_robots):
+    for i, robot in enumerate(team.robot_specs):
+        half = [robot.length / 2, robot.width / 2, 0.05]
         body = root.worldbody.add("body", name=f"robot{i}", pos=[0, 0, ROBOT_HEIGHT])
         for axis, kind, joint in ((0, "slide", "x"), (1, "slide", "y"), (2, "hinge", "yaw")):
             direction = [0.0, 0.0, 0.0]

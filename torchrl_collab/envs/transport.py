@@ -29,6 +29,7 @@ from torchrl_collab.envs.team import (
     add_collision_sensors,
     add_contact_position_sensors,
     add_range_sensors,
+    make_team,
 )
 
 #: Robot choices: ``"planar"`` velocity bases, or ``"go2"`` quadrupeds on legs.
@@ -75,8 +76,9 @@ class TransportEnv(EnvBase):
     Layout (``B = num_envs``, ``n = n_agents``, ``F = 15 + range_rays``):
 
     - ``("agents", "action")``: ``[B, n, 3]``, body-frame target ``(vx, vy, yaw
-      rate)`` in m/s and rad/s, bounded by the action spec (the robot's
-      :class:`~torchrl_collab.envs.team.RobotSpec`). Out-of-range actions are
+      rate)`` in m/s and rad/s, bounded by the action spec (each robot's own
+      :class:`~torchrl_collab.envs.team.RobotSpec`, ``team.robot_specs[i]``, and the
+      force limits of its actuators too, see ``RobotSpec.max_force``). Out-of-range actions are
       clipped to the bounds; a NaN or infinite action raises ``ValueError``
       naming the env indices.
     - ``("agents", "observation")``: ``[B, n, n * F]``: the robot's own block
@@ -143,7 +145,8 @@ class TransportEnv(EnvBase):
             controller is the trot of :class:`~torchrl_collab.envs.gait.Go2GaitController`).
             The keys and their meaning are the same for both.
         team: the :class:`~torchrl_collab.envs.team.TeamSpec` (two Go2-sized
-            robots and a 1.2 m rod by default).
+            robots and a 1.2 m rod by default; a name of
+            :data:`~torchrl_collab.envs.team.TEAMS`, e.g. ``"hetero"``, also works).
         controller: the low-level controller (by default :class:`PlanarVelocityController`
             for ``"planar"``, :class:`~torchrl_collab.envs.gait.Go2GaitController` for ``"go2"``).
         arrival_radius: the paper's ``b``, in m.
@@ -180,7 +183,7 @@ class TransportEnv(EnvBase):
         physics_timestep: float | None = None,
         num_threads: int | None = None,
         robot: str = "planar",
-        team: TeamSpec | None = None,
+        team: TeamSpec | str | None = None,
         controller: LowLevelController | None = None,
         arrival_radius: float = 0.5,
         range_rays: int | None = None,
@@ -193,7 +196,7 @@ class TransportEnv(EnvBase):
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         if robot not in ROBOTS:
             raise ValueError(f"robot must be one of {list(ROBOTS)}, got {robot!r}")
-        self.team = team if team is not None else TeamSpec()
+        self.team = make_team(team) if team is not None else TeamSpec()
         self.team_model = _team_model(robot, self.team)
         self.robot = robot
         if physics_timestep is None:
@@ -315,8 +318,8 @@ class TransportEnv(EnvBase):
 
         B = self.num_envs
         self._anchors = torch.as_tensor(self.team.anchors(), dtype=torch.float64)
-        bounds = torch.as_tensor(self.team.robot.command_bounds, dtype=torch.float32)
-        self._command_high = bounds.expand(n, 3)
+        # [n, 3]: each robot's own bounds (a heterogeneous team has several)
+        self._command_high = torch.as_tensor(self.team.command_bounds, dtype=torch.float32)
         self._destination = torch.tensor(self.scene.destination, dtype=torch.float32).repeat(B, 1)
         self._step_count = torch.zeros(B, 1, dtype=torch.int64)
         self._last_position = torch.zeros(B, n, 2)

@@ -18,6 +18,7 @@ from torchrl_collab.allocation import BudgetAllocator, EIAllocator, UniformAlloc
 from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
 from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, make_scene
+from torchrl_collab.envs.team import make_team
 from torchrl_collab.modules import make_agent_actors, make_critic
 from torchrl_collab.objectives import (
     MACPOUpdate,
@@ -63,14 +64,15 @@ def build_env(
     config: TrainConfig, *, num_envs: int | None = None, seed: int | None = None
 ) -> TransformedEnv:
     """The training env: :func:`make_env` on :func:`build_scene` (the scene or its family),
-    with the robots' :func:`sensing_kwargs`, with the cost penalty if the method is
-    reward-only."""
+    with the config's team (:data:`~torchrl_collab.envs.TEAMS`) and the robots'
+    :func:`sensing_kwargs`, with the cost penalty if the method is reward-only."""
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
     extra = {}
     if config.tracking == "legged":  # planar bases that follow commands as the Go2 does
         extra["controller"] = PlanarVelocityController(lag=LEGGED_TRACKING)
     return make_env(
         build_scene(config),
+        team=make_team(config.team),
         num_envs=num_envs or config.num_envs,
         seed=config.seed if seed is None else seed,
         cost_penalty=penalty,

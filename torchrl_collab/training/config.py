@@ -26,6 +26,7 @@ import torch
 
 from torchrl_collab.allocation.acquisition import ACQUISITIONS
 from torchrl_collab.envs.scenes import SCENES, corridor_family, gate_family
+from torchrl_collab.envs.team import TEAMS
 from torchrl_collab.envs.transport import ROBOTS
 from torchrl_collab.objectives.sequential import BUDGET_HORIZONS
 
@@ -36,6 +37,7 @@ COLLECTOR_BACKENDS = ("direct", "process", "ray")
 SCENE_NAMES = tuple(SCENES)
 ROBOT_NAMES = ROBOTS
 TRACKINGS = ("ideal", "legged")
+TEAM_NAMES = tuple(TEAMS)
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
 #: :func:`parse_config` to the flags a user did not set (see the module's docstring).
@@ -66,6 +68,14 @@ class TrainConfig:
     robot: str = field(
         default="planar",
         metadata={"help": f"one of {ROBOT_NAMES}: planar velocity bases or Go2 quadrupeds on legs"},
+    )
+    team: str = field(
+        default="default",
+        metadata={
+            "help": f"one of {TEAM_NAMES}: the paper's two identical robots, or 'hetero' (the "
+            "second robot slower, 60 %% of the speed bounds, and less agile, 40 %% of the "
+            "force and torque limits: torchrl_collab.envs.TEAMS)"
+        },
     )
     tracking: str = field(
         default="ideal",
@@ -219,6 +229,7 @@ class TrainConfig:
             "scene": SCENE_NAMES,
             "robot": ROBOT_NAMES,
             "tracking": TRACKINGS,
+            "team": TEAM_NAMES,
             "collector_backend": COLLECTOR_BACKENDS,
         }
         for name, allowed in choices.items():
@@ -272,6 +283,11 @@ class TrainConfig:
                 "--tracking legged makes planar bases follow commands as legs "
                 f"do; with --robot {self.robot} the legs are simulated, use "
                 "--tracking ideal"
+            )
+        if self.team != "default" and self.robot != "planar":
+            raise ValueError(
+                f"--team {self.team} sets per-robot force limits, which the planar bases' "
+                f"actuators apply; with --robot {self.robot} use --team default"
             )
         if not math.isfinite(self.init_log_std):
             raise ValueError(f"--init-log-std must be a finite number, got {self.init_log_std}")
