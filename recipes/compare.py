@@ -44,17 +44,17 @@ from torchrl_collab.comparison import (
     METRICS,
     RunMismatch,
     RunNotReady,
-    check_run_config,
-    check_same_experiment,
+    collect_runs,
     curve_band,
     find_runs,
     format_interval,
     interval_estimates,
+    load_run_config,
     outcome_matrix,
     paired_difference,
     probability_of_improvement,
     run_dir_name,
-    run_one,
+    select_runs,
 )
 from torchrl_collab.training import CHECKPOINT, METHODS, TrainConfig, parse_config
 
@@ -147,47 +147,21 @@ def collect(ours, rest: list[str], out_dir: Path) -> dict[str, dict[int, dict]]:
             raise RunMismatch(
                 f"{out_dir} holds runs of unknown methods {unknown}; methods: {list(METHODS)}"
             )
-        methods = ours.methods or [m for m in LABELS if any(arm == m for arm, _ in found)]
-        seeds = ours.seeds or sorted({seed for _, seed in found})
-        if ours.methods is not None or ours.seeds is not None:
-            missing = [
-                str(out_dir / run_dir_name(m, s))
-                for m in methods
-                for s in seeds
-                if (m, s) not in found
-            ]
-            if missing:
-                raise RunNotReady(f"requested runs not found: {missing}")
-        planned = {(m, s): found[(m, s)] for m in methods for s in seeds if (m, s) in found}
+        order = {m: i for i, m in enumerate(LABELS)}
+        found = dict(sorted(found.items(), key=lambda item: (order[item[0][0]], item[0][1])))
+        planned = select_runs(found, ours.methods, ours.seeds)
     else:
-        methods = ours.methods or list(LABELS)
-        seeds = ours.seeds or [0]
+        methods, seeds = ours.methods or list(LABELS), ours.seeds or [0]
         planned = {(m, s): out_dir / run_dir_name(m, s) for m in methods for s in seeds}
-
     configs = {}
     for (method, seed), run_dir in planned.items():
-        if requested is not None:
-            config = dataclasses.replace(
+        if requested is None:  # the run's own config, wherever it was trained
+            configs[(method, seed)] = load_run_config(run_dir)
+        else:
+            configs[(method, seed)] = dataclasses.replace(
                 requested, method=method, seed=seed, run_dir=str(run_dir), resume=""
             )
-        else:  # the run's own config, wherever it was trained
-            config = TrainConfig.load(run_dir / "config.json")
-            config = dataclasses.replace(config, run_dir=str(run_dir), resume="")
-        configs[str(run_dir)] = config
-    # every run of the table is the same experiment: refuse before training anything
-    check_same_experiment(configs)
-    if requested is not None:
-        for name, config in configs.items():
-            check_run_config(Path(name), config)
-
-    results: dict[str, dict[int, dict]] = {}
-    for config in configs.values():
-        summary = run_one(config, train=not ours.table_only)
-        summary["run_dir"] = config.run_dir
-        results.setdefault(config.method, {})[config.seed] = summary
-        row = {k: summary.get(k) for k in (*METRICS, "trials", "frames", "train_time_s")}
-        print(f"{LABELS[config.method]} seed {config.seed}: {json.dumps(row)}", flush=True)
-    return results
+    return collect_runs(configs, train=not ours.table_only)
 
 
 def table(

@@ -451,6 +451,7 @@ CHECKS = {
     "target_kl": lambda b, v: b("macpo").update.target_kl == v,
     "tracking": lambda b, v: b("safe_happo").env.base_env.controller.lag is not None,
     "robot": lambda b, v: _check_robot(b, v),
+    "fixed_shares": lambda b, v: _check_fixed_shares(),
     "team": lambda b, v: (
         b("safe_happo").env.base_env.team == TEAMS[v]
         and b("safe_happo").recorded["evaluate"]["env_kwargs"]["team"] == TEAMS[v]
@@ -502,6 +503,22 @@ def _check_scene_defaults():
     assert other.scene_defaults == {} and other.total_frames == TrainConfig().total_frames
 
 
+def _check_fixed_shares():
+    from torchrl_collab.allocation import FixedAllocator
+    from torchrl_collab.training import build_allocator
+
+    for method in ("safe_happo", "macpo"):
+        allocator = build_allocator(TrainConfig(method=method, fixed_shares=(0.2, 0.8)), 2)
+        assert isinstance(allocator, FixedAllocator)
+        assert allocator.propose().tolist() == pytest.approx([0.2, 0.8])
+    for method, match in (("uca", "uniform split"), ("happo", "no budgets")):
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(method=method, fixed_shares=(0.2, 0.8))
+    with pytest.raises(ValueError, match="summing to 1"):
+        TrainConfig(fixed_shares=(0.2, 0.7))
+    return True
+
+
 def test_every_field_has_a_check():
     import dataclasses
 
@@ -518,6 +535,7 @@ def test_every_field_has_a_check():
         "gate_offset_range",
         "scene_defaults",
         "ray_address",
+        "fixed_shares",  # only for safe_happo and macpo: checked on its own config
     }
 
 

@@ -58,6 +58,11 @@ from torchrl_collab.training import CHECKPOINT, TrainConfig, train_method
 
 __all__ = [
     "EXECUTION_FIELDS",
+    "check_run_config",
+    "check_same_experiment",
+    "collect_runs",
+    "load_run_config",
+    "select_runs",
     "METRICS",
     "RunMismatch",
     "RunNotReady",
@@ -254,6 +259,55 @@ def check_same_experiment(
             )
 
 
+def select_runs(
+    found: Mapping[tuple[str, int], Path],
+    arms: Sequence[str] | None,
+    seeds: Sequence[int] | None,
+) -> dict[tuple[str, int], Path]:
+    """The runs of :func:`find_runs` for ``arms`` x ``seeds`` (``None``: every one found, in
+    the order found). A requested run that is not there raises :class:`RunNotReady` naming
+    it: a table never leaves a requested run out."""
+    requested = arms is not None or seeds is not None
+    arms = list(arms) if arms is not None else list(dict.fromkeys(a for a, _ in found))
+    seeds = list(seeds) if seeds is not None else sorted({s for _, s in found})
+    missing = [run_dir_name(a, s) for a in arms for s in seeds if (a, s) not in found]
+    if requested and missing:
+        raise RunNotReady(f"requested runs not found: {missing}")
+    return {(a, s): found[(a, s)] for a in arms for s in seeds if (a, s) in found}
+
+
+def collect_runs(
+    configs: Mapping[tuple[str, int], TrainConfig],
+    *,
+    train: bool = True,
+    arm_fields: Sequence[str] = ("method",),
+    verbose: bool = True,
+) -> dict[str, dict[int, dict]]:
+    """``{arm: {seed: summary}}`` of the runs ``{(arm, seed): config}`` (``config.run_dir``
+    each): all checked first (one experiment, :func:`check_same_experiment`; each run's
+    saved config, :func:`check_run_config`), so a mismatch stops the comparison before
+    anything trains; then :func:`run_one` each in turn. ``summary["run_dir"]`` is set."""
+    check_same_experiment({c.run_dir: c for c in configs.values()}, arm_fields=arm_fields)
+    for config in configs.values():
+        check_run_config(Path(config.run_dir), config)
+    results: dict[str, dict[int, dict]] = {}
+    for (arm, seed), config in configs.items():
+        summary = run_one(config, train=train)
+        summary["run_dir"] = config.run_dir
+        results.setdefault(arm, {})[seed] = summary
+        if verbose:
+            row = {k: summary.get(k) for k in (*METRICS, "trials", "frames", "train_time_s")}
+            print(f"{arm} seed {seed}: {json.dumps(row)}", flush=True)
+    return results
+
+
+def load_run_config(run_dir: Path) -> TrainConfig:
+    """The config a run was trained with, pointed at where the run is now (it may have been
+    trained elsewhere and copied here)."""
+    config = TrainConfig.load(Path(run_dir) / "config.json")
+    return dataclasses.replace(config, run_dir=str(run_dir), resume="")
+
+
 # ------------------------------------------------------------------- the estimates
 def outcome_matrix(summaries: Sequence[Mapping], metric: str) -> np.ndarray:
     """``X[t, k]``: the per-trial score of ``metric`` in trial ``t`` of run ``k``.
@@ -346,9 +400,10 @@ def interval_estimates(
     """Point estimate and stratified-bootstrap interval of ``metric`` for each arm.
 
     Args:
-        matrices: ``{arm: X}``, ``X[t, k]`` from :func:`outcome_matrix` (trials x seeds).
-        metric: one of :data:`METRICS` (it picks the aggregate: the nan-mean for
-            straightness, the mean otherwise).
+        matrices: ``{arm: X}``, ``X[t, k]`` from :func:`outcome_matrix` (trials x seeds),
+            or any matrix of samples x seeds (e.g. the last training iterations' ``F``).
+        metric: the name of what ``X`` holds; it picks the aggregate: the nan-mean for
+            ``"straightness"``, the mean for anything else.
 
     Keyword Args:
         reps: bootstrap resamples.

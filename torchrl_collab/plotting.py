@@ -10,6 +10,8 @@
   over training.
 - :func:`plot_contact_atlas`: every contact of an evaluation, coloured by team
   part, over the scene and the payload paths.
+- :func:`plot_split_sweep`: the objective ``F`` and the safety figures against a fixed
+  budget split, with the EI allocator's shares over training on top.
 
 matplotlib is an optional dependency (``pip install -e ".[plot]"``); it is
 imported when a figure is drawn, with the non-interactive Agg backend.
@@ -349,6 +351,103 @@ def plot_allocation(history: Mapping[str, Sequence], path: str | Path, *, title:
     for ax in axes.flat:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Path:
+    """The split sweep (``benchmarks/split_sweep.py``): against the share of agent 0,
+    the EI allocator's shares over training (top: one line per seed, frames upwards),
+    then ``F``, collision % and arrival % of each fixed split with its interval (UCA, the
+    share 0.5, marked), and EI at its final share (horizontal bar: that share's
+    interval over seeds).
+
+    Args:
+        sweep: ``{"arms": {arm: {"share": s or None, "F" | "collision_rate" |
+            "arrival_rate": {"estimate", "ci_low", "ci_high"}}}, "ei": {"final_share":
+            {...}, "share_history": [{"seed", "frames", "share"}]}}``.
+        path: the PNG to write.
+
+    Examples:
+        >>> import tempfile, os
+        >>> point = lambda v: {"estimate": v, "ci_low": v - 1, "ci_high": v + 1}
+        >>> arms = {a: {"share": s, "F": point(s), "collision_rate": point(1.0),
+        ...             "arrival_rate": point(90.0)} for a, s in (("fixed0.30", 0.3), ("uca", 0.5))}
+        >>> arms["ei"] = {**arms["uca"], "share": None}
+        >>> ei = {"final_share": point(0.4), "share_history": [
+        ...     {"seed": 0, "frames": [1, 2], "share": [0.5, 0.4]}]}
+        >>> out = os.path.join(tempfile.mkdtemp(), "sweep.png")
+        >>> plot_split_sweep({"arms": arms, "ei": ei}, out).name
+        'sweep.png'
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        4, 1, figsize=(6.5, 10), sharex=True, gridspec_kw={"height_ratios": [1.2, 1, 1, 1]}
+    )
+    arms = sweep["arms"]
+    fixed = sorted(
+        ((a, v) for a, v in arms.items() if v.get("share") is not None), key=lambda x: x[1]["share"]
+    )
+    ei = sweep.get("ei") or {}
+    top = axes[0]
+    for run in ei.get("share_history", []):
+        top.plot(run["share"], run["frames"], lw=0.8, alpha=0.7, label=f"EI, seed {run['seed']}")
+    top.set(ylabel="frames", title="EI allocator: share of agent 0 over training")
+    if ei.get("share_history"):
+        top.legend(fontsize=7)
+
+    def interval(entry):
+        e = entry.get("estimate")
+        lo = e if entry.get("ci_low") is None else entry["ci_low"]
+        hi = e if entry.get("ci_high") is None else entry["ci_high"]
+        return e, lo, hi
+
+    panels = (("F", "F = w1 J_R - w2 J_C (end of training)"), ("collision_rate", "collision %"))
+    panels += (("arrival_rate", "arrival %"),)
+    final = ei.get("final_share")
+    for ax, (key, label) in zip(axes[1:], panels, strict=True):
+        xs, ys, lows, highs = [], [], [], []
+        for _, entry in fixed:
+            e, lo, hi = interval(entry.get(key) or {})
+            if e is None:
+                continue
+            xs.append(entry["share"])
+            ys.append(e)
+            lows.append(e - lo)
+            highs.append(hi - e)
+        ax.errorbar(xs, ys, yerr=[lows, highs], fmt="o-", capsize=3, label="fixed split")
+        if "uca" in arms and (arms["uca"].get(key) or {}).get("estimate") is not None:
+            e, lo, hi = interval(arms["uca"][key])
+            ax.errorbar(
+                [0.5],
+                [e],
+                yerr=[[e - lo], [hi - e]],
+                fmt="s",
+                color="tab:green",
+                capsize=3,
+                label="UCA (0.5)",
+            )
+        if "ei" in arms and final and final.get("estimate") is not None:
+            e, lo, hi = interval(arms["ei"].get(key) or {})
+            s, s_lo, s_hi = interval(final)
+            if e is not None:
+                ax.errorbar(
+                    [s],
+                    [e],
+                    xerr=[[s - s_lo], [s_hi - s]],
+                    yerr=[[e - lo], [hi - e]],
+                    fmt="D",
+                    color="tab:red",
+                    capsize=3,
+                    label="EI (final share)",
+                )
+        ax.set(ylabel=label)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    axes[-1].set(xlabel="budget share of agent 0 (robot 0)", xlim=(0.0, 1.0))
+    top.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

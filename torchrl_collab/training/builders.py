@@ -14,7 +14,12 @@ import numpy as np
 import torch
 from torchrl.envs import TransformedEnv
 
-from torchrl_collab.allocation import BudgetAllocator, EIAllocator, UniformAllocator
+from torchrl_collab.allocation import (
+    BudgetAllocator,
+    EIAllocator,
+    FixedAllocator,
+    UniformAllocator,
+)
 from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
 from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, make_scene
@@ -228,11 +233,30 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
     The one place an allocator is built from a config: an :class:`EIAllocator`
     (``allocator_window``, ``min_share``, ``acquisition``, ``reward_weight``,
     ``cost_weight``, ``seed``) for ``safe_happo`` and ``macpo``, a
-    :class:`UniformAllocator` for ``uca``.
+    :class:`UniformAllocator` for ``uca``; with ``fixed_shares`` a
+    :class:`FixedAllocator` of those shares instead of the EI allocator (``min_share``
+    bounds EI's search, not a fixed split).
+
+    Examples:
+        >>> build_allocator(TrainConfig(fixed_shares=(0.3, 0.7)), 2).propose()
+        tensor([0.3000, 0.7000])
+        >>> build_allocator(TrainConfig(fixed_shares=(0.3, 0.7)), 3)
+        Traceback (most recent call last):
+        ...
+        ValueError: --fixed-shares: the team has 3 agents, got 2 shares (0.3, 0.7)
     """
     kind = ALLOCATORS.get(config.method)
     if kind is None:
         return None
+    if config.fixed_shares:
+        shares = config.fixed_shares
+        if len(shares) != n_agents:
+            raise ValueError(
+                f"--fixed-shares: the team has {n_agents} agents, got {len(shares)} shares {shares}"
+            )
+        return FixedAllocator(
+            shares, reward_weight=config.reward_weight, cost_weight=config.cost_weight
+        )
     if kind == "uniform":
         return UniformAllocator(
             n_agents, reward_weight=config.reward_weight, cost_weight=config.cost_weight

@@ -171,6 +171,14 @@ class TrainConfig:
 
     # the constraint and its allocation
     cost_limit: float = field(default=0.5, metadata={"help": "u: limit of the episode cost J_C"})
+    fixed_shares: tuple[float, ...] = field(
+        default=(),
+        metadata={
+            "help": "budget shares S_0 .. S_{n-1} (>= 0, summing to 1) that a FixedAllocator "
+            "keeps all run, in place of the EI allocator of safe_happo and macpo (a fixed "
+            "split; benchmarks/split_sweep.py); empty: the method's allocator"
+        },
+    )
     allocator_window: int = field(default=10, metadata={"help": "W: GP sliding window"})
     acquisition: str = field(default="log_ei", metadata={"help": f"one of {ACQUISITIONS}"})
     min_share: float = field(default=0.1, metadata={"help": "smallest budget share of an agent"})
@@ -276,6 +284,7 @@ class TrainConfig:
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
+        self._validate_fixed_shares()
         if not 0 <= self.min_share < 0.5:
             raise ValueError(f"--min-share must be in [0, 0.5), got {self.min_share}")
         if self.tracking == "legged" and self.robot != "planar":
@@ -299,6 +308,25 @@ class TrainConfig:
             )
         self.scene_family_kwargs()  # ranges that cannot be built raise here
         self._validate_collector()
+
+    def _validate_fixed_shares(self) -> None:
+        """``fixed_shares``: only for the methods with an EI allocator, finite, >= 0, sum 1."""
+        shares = self.fixed_shares
+        if not shares:
+            return
+        if self.method not in ("safe_happo", "macpo"):
+            why = (
+                "UCA is the uniform split already (--fixed-shares 0.5 0.5 with safe_happo)"
+                if self.method == "uca"
+                else f"{self.method} has no budgets"
+            )
+            raise ValueError(
+                f"--fixed-shares replaces the EI allocator of safe_happo and macpo; {why}"
+            )
+        if not all(math.isfinite(v) and v >= 0 for v in shares) or abs(sum(shares) - 1) > 1e-6:
+            raise ValueError(
+                f"--fixed-shares must be numbers >= 0 summing to 1, got {list(shares)}"
+            )
 
     def _validate_collector(self) -> None:
         """The collector flags: backend, workers (dividing the envs), Ray's address."""

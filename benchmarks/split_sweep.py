@@ -1,0 +1,404 @@
+"""Split sweep: fixed budget splits against EI and UCA, over seeds (how much the split matters).
+
+Trains sequential HAPPO with per-agent Lagrangian budgets (the proposed method's update)
+under a ``FixedAllocator`` at each share of ``--shares`` (agent 0 gets ``s`` of the team
+budget ``d = u - J_C``, agent 1 gets ``1 - s``), under the EI allocator (the proposed
+method), and under UCA, on every seed of ``--seeds``; any training flag after the sweep's
+own applies to every run (``--team hetero``, ``--total-frames``, ...):
+
+    python benchmarks/split_sweep.py --team hetero --seeds 0 1 2 --num-threads 1
+    python benchmarks/split_sweep.py --shares 0.2 0.5 0.8 --seeds 0 --total-frames 1500000
+    python benchmarks/split_sweep.py --table-only --out-dir runs/split_sweep
+
+Arms and their run directories (``OUT/<arm>_s<seed>``, resumable as in
+``recipes/compare.py``: a done run is reused, a killed one resumes, ``--table-only``
+trains nothing and builds the table from the directories found):
+
+- ``fixed<s>`` (``fixed0.10`` ...): ``safe_happo`` with ``--fixed-shares s 1-s``;
+- ``uca``: the uniform split, which is the share 0.5 (a share of 0.5 in ``--shares`` is
+  this run, not trained twice);
+- ``ei``: ``safe_happo`` as it is, EI allocation (``--no-ei`` leaves it out).
+
+For two-robot teams. Per arm it reports ``F = w1 J_R - w2 J_C`` (the allocator's
+objective: its mean over the last ``--f-last`` training iterations of each seed) and
+the Table II figures of the final evaluation, each with a 95 % stratified-bootstrap
+interval over seeds (and iterations or trials within each seed: rliable, as
+``torchrl_collab.comparison``); for EI its share of agent 0 over training and at the end
+(the mean over the same last iterations); the *oracle*, the fixed split of the highest
+arrival % (ties: fewer collisions, then higher F), with its paired difference to UCA
+and to EI on the same evaluation seeds. Writes ``split_sweep.json``, ``split_sweep.md``
+and ``split_sweep.png`` (F and the safety figures against the share, the EI shares
+over training on top) in ``--out-dir``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_collab.comparison import (
+    METRICS,
+    RunMismatch,
+    RunNotReady,
+    collect_runs,
+    find_runs,
+    format_interval,
+    interval_estimates,
+    load_run_config,
+    outcome_matrix,
+    paired_difference,
+    run_dir_name,
+    select_runs,
+)
+from torchrl_collab.training import CHECKPOINT, TrainConfig, parse_config
+
+DEFAULT_SHARES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+PER_RUN_FLAGS = {
+    "--seed": "--seeds",
+    "--run-dir": "--out-dir",
+    "--resume": "--out-dir",
+    "--fixed-shares": "--shares",
+}
+DIGITS = {"F": 1, "collision_rate": 1, "arrival_rate": 1, "straightness": 2, "time_s": 1}
+
+
+def arm_name(share: float) -> str:
+    """The arm of a fixed split: ``fixed0.30``; the share 0.5 is UCA.
+
+    Examples:
+        >>> arm_name(0.3), arm_name(0.5)
+        ('fixed0.30', 'uca')
+    """
+    return "uca" if abs(share - 0.5) < 1e-9 else f"fixed{share:.2f}"
+
+
+def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
+    """The config of an arm: ``uca``, ``ei`` (safe_happo) or a fixed split of ``share``."""
+    if arm == "uca":
+        return dataclasses.replace(base, method="uca", fixed_shares=())
+    if arm == "ei":
+        return dataclasses.replace(base, method="safe_happo", fixed_shares=())
+    return dataclasses.replace(
+        base, method="safe_happo", fixed_shares=(share, round(1.0 - share, 12))
+    )
+
+
+def arm_share(config: TrainConfig) -> float | None:
+    """The fixed share of agent 0 of an arm's config (0.5 for UCA, ``None`` for EI)."""
+    if config.method == "uca":
+        return 0.5
+    return float(config.fixed_shares[0]) if config.fixed_shares else None
+
+
+def arm_of(config: TrainConfig) -> str:
+    """The arm a run's config trains (the inverse of :func:`arm_config`); another method's
+    name for a run that is no arm of the sweep.
+
+    Examples:
+        >>> arm_of(TrainConfig(fixed_shares=(0.3, 0.7))), arm_of(TrainConfig(method="uca"))
+        ('fixed0.30', 'uca')
+        >>> arm_of(TrainConfig()), arm_of(TrainConfig(method="mappo"))
+        ('ei', 'mappo')
+    """
+    if config.method not in ("safe_happo", "uca"):
+        return config.method
+    share = arm_share(config)
+    return "ei" if share is None else arm_name(share)
+
+
+def is_sweep_arm(arm: str) -> bool:
+    return arm in ("ei", "uca") or arm.startswith("fixed")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], add_help=False, allow_abbrev=False
+    )
+    parser.add_argument(
+        "--shares",
+        nargs="+",
+        type=float,
+        default=None,
+        help=f"shares of agent 0, in (0, 1), distinct (default: {list(DEFAULT_SHARES)}; "
+        "0.5 is UCA)",
+    )
+    parser.add_argument(
+        "--seeds", nargs="+", type=int, default=None, help="training seeds (default: 0)"
+    )
+    parser.add_argument(
+        "--ei", action=argparse.BooleanOptionalAction, default=True, help="train the EI arm"
+    )
+    parser.add_argument("--out-dir", default="runs/split_sweep")
+    parser.add_argument(
+        "--table-only", action="store_true", help="train nothing: tabulate the runs in --out-dir"
+    )
+    parser.add_argument(
+        "--f-last", type=int, default=10, help="training iterations F and EI's share are read over"
+    )
+    parser.add_argument("--bootstrap-reps", type=int, default=2000)
+    parser.add_argument("--confidence", type=float, default=0.95)
+    parser.add_argument("--bootstrap-seed", type=int, default=0)
+    return parser
+
+
+def check_args(parser: argparse.ArgumentParser, ours, rest: list[str]) -> None:
+    if ours.shares is not None:
+        bad = [s for s in ours.shares if not 0 < s < 1]
+        if bad:
+            parser.error(f"--shares must lie in (0, 1), got {bad}")
+        if len({round(s, 9) for s in ours.shares}) != len(ours.shares):
+            parser.error(f"--shares has duplicates: {ours.shares}")
+    if ours.seeds is not None:
+        if any(s < 0 for s in ours.seeds):
+            parser.error(f"--seeds must be >= 0, got {[s for s in ours.seeds if s < 0]}")
+        if len(set(ours.seeds)) != len(ours.seeds):
+            parser.error(f"--seeds has duplicates: {ours.seeds}")
+    for name in ("f_last", "bootstrap_reps"):
+        if getattr(ours, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(ours, name)}")
+    if not 0 < ours.confidence < 1:
+        parser.error(f"--confidence must be in (0, 1), got {ours.confidence}")
+    for token in rest:
+        flag = token.split("=", 1)[0]
+        if flag in PER_RUN_FLAGS:
+            parser.error(f"{flag} is set per run by split_sweep.py: use {PER_RUN_FLAGS[flag]}")
+
+
+def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict[str, float | None]]:
+    """``({arm: {seed: summary}}, {arm: share})``: trained, resumed, reused or found."""
+    requested = None
+    if rest or not ours.table_only:
+        requested = parse_config(rest, description=__doc__, defaults=TrainConfig())
+    shares = list(ours.shares or DEFAULT_SHARES)
+    arms = {arm_name(s): s for s in sorted(shares)}
+    arms.setdefault("uca", 0.5)
+    if ours.ei:
+        arms["ei"] = None
+    if ours.table_only:
+        found = {k: v for k, v in find_runs(out_dir).items() if is_sweep_arm(k[0])}
+        if not found:
+            raise FileNotFoundError(f"no split-sweep runs found in {str(out_dir)!r}")
+        names = list(arms) if ours.shares is not None else None
+        planned = select_runs(found, names, ours.seeds)
+        if ours.shares is None and not ours.ei:
+            planned = {k: v for k, v in planned.items() if k[0] != "ei"}
+    else:
+        seeds = ours.seeds or [0]
+        planned = {(a, s): out_dir / run_dir_name(a, s) for a in arms for s in seeds}
+    configs = {}
+    for (arm, seed), run_dir in planned.items():
+        if requested is None:
+            configs[(arm, seed)] = load_run_config(run_dir)
+        else:
+            config = arm_config(requested, arm, arms.get(arm, _share_of_name(arm)))
+            configs[(arm, seed)] = dataclasses.replace(
+                config, seed=seed, run_dir=str(run_dir), resume=""
+            )
+    for (arm, _), config in configs.items():
+        if arm_of(config) != arm:
+            raise RunMismatch(
+                f"{config.run_dir}: its config (method {config.method!r}, fixed_shares "
+                f"{list(config.fixed_shares)}) trains the arm {arm_of(config)!r}, not {arm!r}"
+            )
+    results = collect_runs(
+        configs, train=not ours.table_only, arm_fields=("method", "fixed_shares")
+    )
+    return results, {arm: arm_share(configs[(arm, s)]) for arm, s in configs}
+
+
+def _share_of_name(arm: str) -> float | None:
+    if arm.startswith("fixed"):
+        return float(arm.removeprefix("fixed"))
+    return 0.5 if arm == "uca" else None
+
+
+def histories(runs: dict[int, dict]) -> dict[int, list[dict]]:
+    """Each seed's training history (the checkpoint's rows)."""
+    out = {}
+    for seed, summary in sorted(runs.items()):
+        saved = torch.load(Path(summary["run_dir"]) / CHECKPOINT, weights_only=False)
+        out[seed] = saved["history"]
+    return out
+
+
+def last_values(history: list[dict], key: str, last: int) -> list[float]:
+    """The logged ``key`` of the last ``last`` iterations that logged it.
+
+    Examples:
+        >>> last_values([{"F": 1.0}, {}, {"F": 2.0}, {"F": 3.0}], "F", 2)
+        [2.0, 3.0]
+    """
+    return [row[key] for row in history if key in row][-last:]
+
+
+def sweep(results, shares, *, f_last: int, reps: int, confidence: float, seed: int) -> dict:
+    """The sweep's table: per arm F and the Table II figures with intervals, EI's shares,
+    the oracle."""
+    options = dict(reps=reps, confidence=confidence, seed=seed)
+    order = sorted(results, key=lambda a: (shares[a] is None, shares[a] or 0.0))
+    out = {"arms": {}, "ei": None, "oracle": None}
+    logged = {arm: histories(results[arm]) for arm in order}
+    for arm in order:
+        runs = [results[arm][s] for s in sorted(results[arm])]
+        entry = {"share": shares[arm], "seeds": sorted(results[arm]), "trials": runs[0]["trials"]}
+        for metric in METRICS:
+            matrix = outcome_matrix(runs, metric)
+            entry[metric] = interval_estimates({arm: matrix}, metric, **options)[arm]
+        values = [last_values(h, "allocator/objective", f_last) for h in logged[arm].values()]
+        length = min((len(v) for v in values), default=0)
+        if length:  # [last iterations, seeds]
+            f_matrix = np.array([v[-length:] for v in values], dtype=float).T
+            entry["F"] = interval_estimates({arm: f_matrix}, "F", **options)[arm]
+        else:
+            entry["F"] = {"estimate": None, "ci_low": None, "ci_high": None}
+        entry["per_seed"] = [
+            {
+                "seed": s,
+                **{k: results[arm][s].get(k) for k in METRICS},
+                "F": float(np.mean(v)) if v else None,
+                "train_time_s": results[arm][s].get("train_time_s"),
+            }
+            for s, v in zip(sorted(results[arm]), values, strict=True)
+        ]
+        entry["train_time_s_total"] = sum(r.get("train_time_s") or 0.0 for r in runs)
+        out["arms"][arm] = entry
+    if "ei" in results:
+        ei_runs = logged["ei"]
+        finals = [last_values(h, "share/0", f_last) for h in ei_runs.values()]
+        length = min((len(v) for v in finals), default=0)
+        final = {"estimate": None, "ci_low": None, "ci_high": None}
+        if length:
+            matrix = np.array([v[-length:] for v in finals], dtype=float).T
+            final = interval_estimates({"ei": matrix}, "share", **options)["ei"]
+        out["ei"] = {
+            "final_share": final,
+            "share_history": [
+                {
+                    "seed": s,
+                    "frames": [r["frames"] for r in h if "share/0" in r],
+                    "share": [r["share/0"] for r in h if "share/0" in r],
+                }
+                for s, h in ei_runs.items()
+            ],
+        }
+    out["oracle"] = oracle(results, out["arms"], **options)
+    out["compute"] = {
+        "train_time_s_total": sum(a["train_time_s_total"] for a in out["arms"].values())
+    }
+    out["bootstrap"] = {"reps": reps, "confidence": confidence, "seed": seed, "f_last": f_last}
+    return out
+
+
+def oracle(results, arms: dict, **options) -> dict | None:
+    """The best fixed split (highest arrival %, then fewest collisions, then highest F) and
+    its paired differences to UCA and to EI (``other - oracle`` is what the other loses)."""
+    fixed = [a for a, e in arms.items() if e["share"] is not None]
+    if not fixed:
+        return None
+
+    def rank(arm):
+        e = arms[arm]
+        f = e["F"]["estimate"]
+        return (
+            e["arrival_rate"]["estimate"] or 0.0,
+            -(e["collision_rate"]["estimate"] or 0.0),
+            f if f is not None else -np.inf,
+        )
+
+    best = max(fixed, key=rank)
+    out = {"arm": best, "share": arms[best]["share"], "by": "arrival %, collisions, F"}
+    spread = [arms[a]["arrival_rate"]["estimate"] or 0.0 for a in fixed]
+    out["arrival_spread"] = max(spread) - min(spread)
+    for other in ("uca", "ei"):
+        if other not in results or other == best:
+            continue
+        seeds = sorted(set(results[best]) & set(results[other]))
+        if not seeds:
+            continue
+        pairs = {}
+        for key, metric in (("arrival", "arrival_rate"), ("no_collision", "collision_rate")):
+            x = outcome_matrix([results[other][s] for s in seeds], metric)
+            y = outcome_matrix([results[best][s] for s in seeds], metric)
+            if metric == "collision_rate":
+                x, y = 100.0 - x, 100.0 - y
+            pairs[key] = paired_difference(x, y, **options)
+        out[f"{other}_minus_oracle"] = {"seeds": seeds, **pairs}
+    return out
+
+
+def markdown(data: dict) -> str:
+    lines = [
+        "| arm | share of agent 0 | seeds | F (last iterations) | Collision % | Arrival % | "
+        "Straightness | Time s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for arm, e in data["arms"].items():
+        share = "EI" if e["share"] is None else f"{e['share']:.2f}"
+        if arm == "ei" and data["ei"] and data["ei"]["final_share"]["estimate"] is not None:
+            share = f"EI, final {format_interval(data['ei']['final_share'], 2)}"
+        cells = " | ".join(format_interval(e[k], DIGITS[k]) for k in ("F", *METRICS))
+        lines.append(f"| {arm} | {share} | {len(e['seeds'])} | {cells} |")
+    best = data["oracle"]
+    if best:
+        lines += [
+            "",
+            f"Oracle (best fixed split by {best['by']}): {best['arm']}, "
+            f"arrival spread over the fixed splits {best['arrival_spread']:.1f} % points.",
+        ]
+        for other in ("uca", "ei"):
+            entry = best.get(f"{other}_minus_oracle")
+            if entry:
+                lines.append(
+                    f"{other} - oracle on seeds {entry['seeds']} (paired, % points): arrival "
+                    f"{format_interval(entry['arrival'])}, no collision "
+                    f"{format_interval(entry['no_collision'])}."
+                )
+    lines += ["", f"Training time in all: {data['compute']['train_time_s_total']:.0f} s."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    ours, rest = parser.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        parser.print_help()
+        print("\nTraining flags shared by every run:")
+        parse_config(rest, description=__doc__, defaults=TrainConfig())
+    check_args(parser, ours, rest)
+    out_dir = Path(ours.out_dir)
+    if not ours.table_only:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        results, shares = collect(ours, rest, out_dir)
+    except (RunMismatch, RunNotReady, FileNotFoundError, ValueError) as err:
+        parser.error(str(err))
+    data = sweep(
+        results,
+        shares,
+        f_last=ours.f_last,
+        reps=ours.bootstrap_reps,
+        confidence=ours.confidence,
+        seed=ours.bootstrap_seed,
+    )
+    text = markdown(data)
+    (out_dir / "split_sweep.json").write_text(json.dumps(data, indent=2) + "\n")
+    (out_dir / "split_sweep.md").write_text(text)
+    print(text)
+    from torchrl_collab.plotting import plot_split_sweep
+
+    any_run = next(iter(next(iter(results.values())).values()))
+    plot_split_sweep(
+        data, out_dir / "split_sweep.png", title=f"{any_run.get('scene', '')} split sweep"
+    )
+    return data
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""benchmarks/split_sweep.py: fixed splits, UCA and EI over seeds, resumable, with a figure."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from torchrl_collab import comparison
+from torchrl_collab.training import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+# 2 envs x 100 steps x 2 iterations: the episodes end at the 200-step limit in the second
+# iteration, so F (the allocator's objective) is logged once
+TINY = [
+    "--num-envs",
+    "2",
+    "--rollout-steps",
+    "100",
+    "--total-frames",
+    "400",
+    "--eval-trials",
+    "2",
+    "--no-progress",
+    "--hidden",
+    "8",
+    "--epochs",
+    "1",
+    "--minibatches",
+    "1",
+    "--num-threads",
+    "1",
+    "--logger",
+    "none",
+    "--bootstrap-reps",
+    "50",
+]
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    spec = importlib.util.spec_from_file_location(
+        "split_sweep", ROOT / "benchmarks" / "split_sweep.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_arms_and_their_configs(sweep):
+    base = TrainConfig()
+    fixed = sweep.arm_config(base, "fixed0.30", 0.3)
+    assert fixed.method == "safe_happo" and fixed.fixed_shares == (0.3, 0.7)
+    assert sweep.arm_of(fixed) == "fixed0.30"
+    assert sweep.arm_of(sweep.arm_config(base, "uca", 0.5)) == "uca"
+    assert sweep.arm_of(sweep.arm_config(base, "ei", None)) == "ei"
+    assert sweep.arm_name(0.5) == "uca"  # the uniform split is trained once
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--shares", "0.3", "1.2"], "--shares must lie in (0, 1), got [1.2]"),
+        (["--shares", "0.3", "0.3"], "--shares has duplicates"),
+        (["--seeds", "0", "0"], "--seeds has duplicates"),
+        (["--fixed-shares", "0.3", "0.7"], "--fixed-shares is set per run"),
+        (["--f-last", "0"], "--f-last must be >= 1"),
+    ],
+)
+def test_bad_input(sweep, args, message, capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        sweep.main(args + ["--out-dir", str(tmp_path)])
+    assert message in capsys.readouterr().err
+
+
+def test_table_only_without_runs_names_the_directory(sweep, capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        sweep.main(["--table-only", "--out-dir", str(tmp_path / "nothing")])
+    err = capsys.readouterr().err
+    assert "no runs found" in err and "nothing" in err
+
+
+@pytest.mark.slow
+def test_a_tiny_sweep_trains_resumably_and_writes_its_table_and_figure(
+    sweep, tmp_path, monkeypatch, read_json
+):
+    out = tmp_path / "sweep"
+    data = sweep.main(["--shares", "0.3", "0.5", "--seeds", "0", "--out-dir", str(out)] + TINY)
+    assert list(data["arms"]) == ["fixed0.30", "uca", "ei"]
+    assert data["arms"]["fixed0.30"]["share"] == 0.3 and data["arms"]["ei"]["share"] is None
+    assert data["arms"]["uca"]["F"]["estimate"] is not None  # logged in the second iteration
+    history = data["ei"]["share_history"][0]
+    assert history["seed"] == 0 and len(history["frames"]) == 2
+    assert 0.0 < data["ei"]["final_share"]["estimate"] < 1.0
+    assert data["oracle"]["arm"] in ("fixed0.30", "uca")
+    saved = read_json(out / "split_sweep.json")
+    assert set(saved["arms"]) == {"fixed0.30", "uca", "ei"}
+    assert (out / "split_sweep.png").stat().st_size > 2000 and (out / "split_sweep.md").is_file()
+    assert read_json(out / "fixed0.30_s0" / "config.json")["fixed_shares"] == [0.3, 0.7]
+    # again, and from the directories alone: nothing is trained
+    calls = []
+    monkeypatch.setattr(comparison, "train_method", calls.append)
+    again = sweep.main(["--shares", "0.3", "0.5", "--seeds", "0", "--out-dir", str(out)] + TINY)
+    table = sweep.main(["--table-only", "--out-dir", str(out), "--bootstrap-reps", "50"])
+    assert calls == [] and json.dumps(again["arms"]) == json.dumps(saved["arms"])
+    assert table["arms"]["fixed0.30"]["arrival_rate"] == saved["arms"]["fixed0.30"]["arrival_rate"]
