@@ -182,7 +182,9 @@ def table(
     seeds_used = sorted({s for m in methods for s in results[m]})
     lines = [
         f"Point estimate over all training seeds x evaluation trials [{level} "
-        "stratified-bootstrap interval: seeds, and trials within each seed, resampled].",
+        "stratified-bootstrap interval: seeds, and trials within each seed, resampled]. "
+        "Straightness is over the arrived trials; a bound is ? where some resamples have "
+        "no arrival.",
         "",
         "| Method | seeds x trials | Collision % | Arrival % | Straightness | Time s | paper: "
         "coll. / arr. / straight. / time |",
@@ -304,7 +306,7 @@ def curves(results: dict[str, dict[int, dict]], *, reps: int, confidence: float,
         options = dict(reps=reps, confidence=confidence, seed=seed)
         reward = curve_band(histories, "episode/reward", **options)
         cost = curve_band(histories, "episode/cost", **options)
-        if not reward["frames"] or len(cost["frames"]) != len(reward["frames"]):
+        if not reward["frames"] or cost["frames"] != reward["frames"]:
             continue
         out[LABELS[method]] = {
             "frames": reward["frames"],

@@ -536,28 +536,33 @@ def curve_band(
 ) -> dict[str, list[float]]:
     """The mean over seeds of a logged quantity at each iteration, with a bootstrap band.
 
-    ``histories`` holds one training history per seed (the checkpoint's rows); the rows
-    that log ``key`` are aligned by position and cut to the shortest run. At iteration
-    ``i`` the band is TorchRL's ``bootstrap_estimate`` of the mean of the ``K`` seeds'
-    values (percentile interval; with one seed it is the curve itself).
+    ``histories`` holds one training history per seed (the checkpoint's rows). The runs
+    are aligned by frames (the same config gives every seed the same schedule): the
+    curve has a point at every frame count at which *every* seed logged ``key`` (an
+    iteration in which no episode ended logs no episode reward). There, the band is
+    TorchRL's ``bootstrap_estimate`` of the mean of the ``K`` seeds' values (percentile
+    interval; with one seed it is the curve itself).
 
     Returns:
-        ``{"frames", "mean", "low", "high"}`` (lists; empty if a run logged nothing).
+        ``{"frames", "mean", "low", "high"}`` (lists; empty if no frame count is common).
 
     Examples:
         >>> rows = lambda values: [{"frames": 10 * (i + 1), "r": v} for i, v in enumerate(values)]
         >>> band = curve_band([rows([1.0, 2.0]), rows([3.0, 4.0, 5.0])], "r", reps=100)
         >>> band["frames"], band["mean"]
         ([10, 20], [2.0, 3.0])
+        >>> late = [{"frames": 10}, {"frames": 20, "r": 6.0}]  # no episode ended at first
+        >>> curve_band([rows([1.0, 2.0]), late], "r", reps=100)["mean"]
+        [4.0]
     """
     from torchrl.collectors import bootstrap_estimate
 
-    logged = [[row for row in history if key in row] for history in histories]
-    length = min((len(rows) for rows in logged), default=0)
-    if not length:
+    logged = [{row["frames"]: row[key] for row in history if key in row} for history in histories]
+    common = sorted(set.intersection(*(set(v) for v in logged))) if logged else []
+    if not common:
         return {"frames": [], "mean": [], "low": [], "high": []}
     values = torch.tensor(
-        [[rows[i][key] for rows in logged] for i in range(length)], dtype=torch.float64
+        [[run[f] for run in logged] for f in common], dtype=torch.float64
     )  # [iterations, seeds]
     band = bootstrap_estimate(
         values,
@@ -568,7 +573,7 @@ def curve_band(
         generator=torch.Generator().manual_seed(seed),
     )
     return {
-        "frames": [logged[0][i]["frames"] for i in range(length)],
+        "frames": common,
         "mean": band["estimate"].tolist(),
         "low": band["ci_low"].tolist(),
         "high": band["ci_high"].tolist(),
