@@ -8,15 +8,22 @@ way, and a checkpoint can be turned back into a policy from its saved config alo
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
 from torchrl.envs import TransformedEnv
 
-from torchrl_collab.allocation import BudgetAllocator, EIAllocator, UniformAllocator
+from torchrl_collab.allocation import (
+    BudgetAllocator,
+    EIAllocator,
+    FixedAllocator,
+    UniformAllocator,
+)
 from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
 from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, make_scene
+from torchrl_collab.envs.team import make_team
 from torchrl_collab.modules import make_agent_actors, make_critic
 from torchrl_collab.objectives import (
     MACPOUpdate,
@@ -62,14 +69,15 @@ def build_env(
     config: TrainConfig, *, num_envs: int | None = None, seed: int | None = None
 ) -> TransformedEnv:
     """The training env: :func:`make_env` on :func:`build_scene` (the scene or its family),
-    with the robots' :func:`sensing_kwargs`, with the cost penalty if the method is
-    reward-only."""
+    with the config's team (:data:`~torchrl_collab.envs.TEAMS`) and the robots'
+    :func:`sensing_kwargs`, with the cost penalty if the method is reward-only."""
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
     extra = {}
     if config.tracking == "legged":  # planar bases that follow commands as the Go2 does
         extra["controller"] = PlanarVelocityController(lag=LEGGED_TRACKING)
     return make_env(
         build_scene(config),
+        team=make_team(config.team),
         num_envs=num_envs or config.num_envs,
         seed=config.seed if seed is None else seed,
         cost_penalty=penalty,
@@ -232,11 +240,30 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
     The one place an allocator is built from a config: an :class:`EIAllocator`
     (``allocator_window``, ``min_share``, ``acquisition``, ``reward_weight``,
     ``cost_weight``, ``seed``) for ``safe_happo`` and ``macpo``, a
-    :class:`UniformAllocator` for ``uca``.
+    :class:`UniformAllocator` for ``uca``; with ``fixed_shares`` a
+    :class:`FixedAllocator` of those shares instead of the EI allocator (``min_share``
+    bounds EI's search, not a fixed split).
+
+    Examples:
+        >>> build_allocator(TrainConfig(fixed_shares=(0.3, 0.7)), 2).propose()
+        tensor([0.3000, 0.7000])
+        >>> build_allocator(TrainConfig(fixed_shares=(0.3, 0.7)), 3)
+        Traceback (most recent call last):
+        ...
+        ValueError: --fixed-shares: the team has 3 agents, got 2 shares (0.3, 0.7)
     """
     kind = ALLOCATORS.get(config.method)
     if kind is None:
         return None
+    if config.fixed_shares:
+        shares = config.fixed_shares
+        if len(shares) != n_agents:
+            raise ValueError(
+                f"--fixed-shares: the team has {n_agents} agents, got {len(shares)} shares {shares}"
+            )
+        return FixedAllocator(
+            shares, reward_weight=config.reward_weight, cost_weight=config.cost_weight
+        )
     if kind == "uniform":
         return UniformAllocator(
             n_agents, reward_weight=config.reward_weight, cost_weight=config.cost_weight
@@ -250,3 +277,16 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         cost_weight=config.cost_weight,
         seed=config.seed,
     )
+
+
+def load_checkpoint_policy(checkpoint: str | Path):
+    """The policy of a recipe's ``checkpoint.pt`` and the :class:`TrainConfig` it was trained
+    with (the saved config's fields that this version knows; the run's paths cleared)."""
+    saved = torch.load(checkpoint, weights_only=False, map_location="cpu")
+    known = {f for f in TrainConfig.__dataclass_fields__}
+    values = {k: v for k, v in saved["config"].items() if k in known}
+    config = TrainConfig(**{**values, "resume": "", "run_dir": "", "init_from": ""})
+    env = build_env(config, num_envs=1)
+    policy, update = build_policy_and_update(config, env)
+    update.load_state_dict(saved["state"]["update"])
+    return policy, config

@@ -26,6 +26,7 @@ import torch
 
 from torchrl_collab.allocation.acquisition import ACQUISITIONS
 from torchrl_collab.envs.scenes import SCENES, corridor_family, gate_family
+from torchrl_collab.envs.team import TEAMS
 from torchrl_collab.envs.transport import ROBOTS
 from torchrl_collab.objectives.sequential import BUDGET_HORIZONS
 
@@ -36,6 +37,7 @@ COLLECTOR_BACKENDS = ("direct", "process", "ray")
 SCENE_NAMES = tuple(SCENES)
 ROBOT_NAMES = ROBOTS
 TRACKINGS = ("ideal", "legged")
+TEAM_NAMES = tuple(TEAMS)
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
 #: :func:`parse_config` to the flags a user did not set (see the module's docstring).
@@ -66,6 +68,14 @@ class TrainConfig:
     robot: str = field(
         default="planar",
         metadata={"help": f"one of {ROBOT_NAMES}: planar velocity bases or Go2 quadrupeds on legs"},
+    )
+    team: str = field(
+        default="default",
+        metadata={
+            "help": f"one of {TEAM_NAMES}: the paper's two identical robots, or 'hetero' (the "
+            "second robot slower, 60 %% of the speed bounds, and less agile, 40 %% of the "
+            "force and torque limits: torchrl_collab.envs.TEAMS)"
+        },
     )
     tracking: str = field(
         default="ideal",
@@ -161,6 +171,14 @@ class TrainConfig:
 
     # the constraint and its allocation
     cost_limit: float = field(default=0.5, metadata={"help": "u: limit of the episode cost J_C"})
+    fixed_shares: tuple[float, ...] = field(
+        default=(),
+        metadata={
+            "help": "budget shares S_0 .. S_{n-1} (>= 0, summing to 1) that a FixedAllocator "
+            "keeps all run, in place of the EI allocator of safe_happo and macpo (a fixed "
+            "split; benchmarks/split_sweep.py); empty: the method's allocator"
+        },
+    )
     allocator_window: int = field(default=10, metadata={"help": "W: GP sliding window"})
     acquisition: str = field(default="log_ei", metadata={"help": f"one of {ACQUISITIONS}"})
     min_share: float = field(default=0.1, metadata={"help": "smallest budget share of an agent"})
@@ -219,6 +237,7 @@ class TrainConfig:
             "scene": SCENE_NAMES,
             "robot": ROBOT_NAMES,
             "tracking": TRACKINGS,
+            "team": TEAM_NAMES,
             "collector_backend": COLLECTOR_BACKENDS,
         }
         for name, allowed in choices.items():
@@ -265,6 +284,7 @@ class TrainConfig:
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
+        self._validate_fixed_shares()
         if not 0 <= self.min_share < 0.5:
             raise ValueError(f"--min-share must be in [0, 0.5), got {self.min_share}")
         if self.tracking == "legged" and self.robot != "planar":
@@ -272,6 +292,11 @@ class TrainConfig:
                 "--tracking legged makes planar bases follow commands as legs "
                 f"do; with --robot {self.robot} the legs are simulated, use "
                 "--tracking ideal"
+            )
+        if self.team != "default" and self.robot != "planar":
+            raise ValueError(
+                f"--team {self.team} sets per-robot force limits, which the planar bases' "
+                f"actuators apply; with --robot {self.robot} use --team default"
             )
         if not math.isfinite(self.init_log_std):
             raise ValueError(f"--init-log-std must be a finite number, got {self.init_log_std}")
@@ -283,6 +308,25 @@ class TrainConfig:
             )
         self.scene_family_kwargs()  # ranges that cannot be built raise here
         self._validate_collector()
+
+    def _validate_fixed_shares(self) -> None:
+        """``fixed_shares``: only for the methods with an EI allocator, finite, >= 0, sum 1."""
+        shares = self.fixed_shares
+        if not shares:
+            return
+        if self.method not in ("safe_happo", "macpo"):
+            why = (
+                "UCA is the uniform split already (--fixed-shares 0.5 0.5 with safe_happo)"
+                if self.method == "uca"
+                else f"{self.method} has no budgets"
+            )
+            raise ValueError(
+                f"--fixed-shares replaces the EI allocator of safe_happo and macpo; {why}"
+            )
+        if not all(math.isfinite(v) and v >= 0 for v in shares) or abs(sum(shares) - 1) > 1e-6:
+            raise ValueError(
+                f"--fixed-shares must be numbers >= 0 summing to 1, got {list(shares)}"
+            )
 
     def _validate_collector(self) -> None:
         """The collector flags: backend, workers (dividing the envs), Ray's address."""
