@@ -14,6 +14,8 @@ from torchrl_collab.modules import (
     make_actor,
     make_agent_actors,
     make_critic,
+    make_mlp,
+    row_chunks,
 )
 from torchrl_collab.objectives import SequentialHAPPOUpdate
 
@@ -205,3 +207,44 @@ def test_one_update_on_a_rollout_of_a_team_env():
     assert sorted(diag["order"].tolist()) == [0, 1, 2]
     assert torch.isfinite(diag["agents", "loss_objective"]).all()
     assert diag["skipped_steps"].item() == 0
+
+
+@pytest.mark.parametrize("input_norm", [True, False])
+def test_row_chunks_give_one_pass_values_and_gradients(input_norm):
+    torch.manual_seed(0)
+    net = make_mlp(7, 3, num_cells=[16, 16], input_norm=input_norm)
+    x = torch.randn(5, 11, 7)  # 55 rows, leading dims kept
+    whole = net(x)
+    grads = torch.autograd.grad(whole.square().sum(), list(net.parameters()))
+    passes = []  # the inputs of the first layer: one per pass
+    hook = net[0].register_forward_hook(lambda m, args, out: passes.append(tuple(args[0].shape)))
+    with row_chunks(8):
+        chunked = net(x)
+        chunked_grads = torch.autograd.grad(chunked.square().sum(), list(net.parameters()))
+        assert passes == [(8, 7)] * 6 + [(7, 7)]
+        passes.clear()
+        net(x[0, :8])  # at most the chunk size: one pass
+        assert passes == [(8, 7)]
+    hook.remove()
+    assert chunked.shape == whole.shape == (5, 11, 3)
+    torch.testing.assert_close(chunked, whole)
+    for g, h in zip(chunked_grads, grads, strict=True):
+        torch.testing.assert_close(g, h)
+    with pytest.raises(ValueError, match="row_chunks size"):
+        with row_chunks(0):
+            pass
+
+
+def test_row_chunks_scope_is_the_block_and_state_dict_keys_are_sequentials():
+    net = make_mlp(4, 2, num_cells=[8])
+    reference = torch.nn.Sequential(torch.nn.LayerNorm(4), torch.nn.Sequential(*net[1]))
+    assert list(net.state_dict()) == list(reference.state_dict())
+    passes = []
+    hook = net[0].register_forward_hook(lambda m, args, out: passes.append(args[0].shape[0]))
+    with row_chunks(2):
+        with row_chunks(None):  # nested: the inner setting holds inside
+            net(torch.randn(6, 4))
+        net(torch.randn(6, 4))
+    net(torch.randn(6, 4))
+    hook.remove()
+    assert passes == [6, 2, 2, 2, 6]

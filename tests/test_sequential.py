@@ -337,3 +337,25 @@ def test_budget_horizon_reads_the_step_counter_when_episodes_outlast_the_batch()
     horizon = effective_horizon(0.99, 200)
     assert with_counter["budget_horizon"].item() == pytest.approx(horizon)
     torch.testing.assert_close(with_counter["agents", "budget_per_step"], budgets / horizon)
+
+
+def test_chunked_passes_give_the_one_pass_update():
+    """chunk_size only changes how the networks are evaluated, not the iteration's result."""
+    results = []
+    for chunk_size in (None, 7):  # 60 samples: 9 chunks of at most 7 rows per pass
+        policy, rc, cc = team(3)
+        update = SequentialHAPPOUpdate(policy, rc, cc, seed=3, chunk_size=chunk_size)
+        batch = collect(policy, 3)
+        diags = [update(batch.clone(), budgets=torch.tensor([0.5, 0.3, 0.2])) for _ in range(2)]
+        results.append((snapshot(update), [flatten_diagnostics(d) for d in diags]))
+    (params, diags), (chunked_params, chunked_diags) = results
+    for p, q in zip(chunked_params, params, strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5)
+    for d, e in zip(chunked_diags, diags, strict=True):
+        assert d.keys() == e.keys()
+        for name in d:
+            torch.testing.assert_close(
+                torch.as_tensor(d[name]), torch.as_tensor(e[name]), rtol=1e-4, atol=1e-5, msg=name
+            )
+    with pytest.raises(ValueError, match="chunk_size"):
+        SequentialHAPPOUpdate(*team(), chunk_size=0)

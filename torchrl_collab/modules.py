@@ -20,8 +20,10 @@ agent, never per env) and is the policy a collector uses.
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +41,7 @@ __all__ = [
     "make_critic",
     "make_mlp",
     "make_shared_actor",
+    "row_chunks",
 ]
 
 OBSERVATION_KEY = "observation"
@@ -100,6 +103,71 @@ class AgentView:
         return group_td.apply(pick, batch_size=tensordict.batch_size)
 
 
+_ROW_CHUNK: ContextVar[int | None] = ContextVar("torchrl_collab_row_chunk", default=None)
+
+
+@contextlib.contextmanager
+def row_chunks(size: int | None) -> Iterator[None]:
+    """Within the block, networks built by :func:`make_mlp` run CPU batches ``size`` rows at a time.
+
+    The networks are row-wise (``LayerNorm`` over features, ``Linear``,
+    element-wise activations), so the chunks' outputs, concatenated, are the
+    rows of a single pass up to float rounding (a matrix product may be
+    blocked differently for fewer rows); under autograd the backward
+    accumulates the chunks' gradients. On a CPU, a few thousand rows at a time
+    keep each hidden layer in the cache and in memory the allocator reuses,
+    where one pass over tens of thousands of rows writes every hidden layer to
+    fresh memory (page faults) and reads it back; the sequential updates run
+    their passes this way (their ``chunk_size``). CUDA tensors, and batches of
+    at most ``size`` rows, run in one pass; ``None`` turns chunking off.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> critic = make_critic(state_dim=5)
+        >>> td = TensorDict({"state": torch.randn(10, 5)}, [10])
+        >>> with torch.no_grad():
+        ...     whole = critic(td.clone())["state_value"]
+        ...     with row_chunks(3):  # 4 passes of at most 3 rows
+        ...         chunked = critic(td.clone())["state_value"]
+        >>> torch.allclose(whole, chunked, rtol=1e-5, atol=1e-6)
+        True
+    """
+    if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 1):
+        raise ValueError(f"row_chunks size must be None or an int >= 1, got {size!r}.")
+    token = _ROW_CHUNK.set(size)
+    try:
+        yield
+    finally:
+        _ROW_CHUNK.reset(token)
+
+
+class _RowChunked:
+    """Mixin for a row-wise network: under :func:`row_chunks`, run a CPU batch in chunks."""
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        size = _ROW_CHUNK.get()
+        forward = super().forward
+        if size is None or len(inputs) != 1:
+            return forward(*inputs)
+        x = inputs[0]
+        if x.ndim < 2 or x.device.type != "cpu" or x.shape[:-1].numel() <= size:
+            return forward(x)
+        rows = x.reshape(-1, x.shape[-1])
+        out = torch.cat([forward(part) for part in rows.split(size)])
+        return out.view(*x.shape[:-1], out.shape[-1])
+
+
+class _NormalizedMLP(_RowChunked, nn.Sequential):
+    """``LayerNorm`` over the inputs, then the MLP: ``nn.Sequential(norm, mlp)``, same keys.
+
+    The inner MLP sees chunks of at most the chunk size, so it runs each in one pass.
+    """
+
+
+class _MLP(_RowChunked, MLP):
+    """TorchRL's :class:`~torchrl.modules.MLP`, run in chunks under :func:`row_chunks`."""
+
+
 def _orthogonal_init(mlp: nn.Module, *, hidden_gain: float, output_gain: float) -> None:
     linears = [m for m in mlp.modules() if isinstance(m, nn.Linear)]
     for i, layer in enumerate(linears):
@@ -130,7 +198,7 @@ def make_mlp(
         raise ValueError(
             f"in_features and out_features must be >= 1, got {in_features}, {out_features}."
         )
-    mlp = MLP(
+    mlp = _MLP(
         in_features=in_features,
         out_features=out_features,
         num_cells=list(num_cells),
@@ -141,7 +209,7 @@ def make_mlp(
     )
     _orthogonal_init(mlp, hidden_gain=nn.init.calculate_gain(name), output_gain=output_gain)
     if input_norm:
-        return nn.Sequential(nn.LayerNorm(in_features), mlp)
+        return _NormalizedMLP(nn.LayerNorm(in_features), mlp)
     return mlp
 
 

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import PopArtValueNorm
 
-from torchrl_collab.modules import MultiAgentPolicy
+from torchrl_collab.modules import MultiAgentPolicy, row_chunks
 from torchrl_collab.objectives._utils import (
     check_int,
     check_positive,
@@ -117,6 +117,12 @@ class SequentialUpdate(nn.Module):
             ``cost_critic``); each writes its own value key, e.g.
             ``make_critic(env, value_key="cost_value_spacing")``. Defaults to
             the ``estimator``'s (none when the update builds the estimator).
+        chunk_size (int, optional): rows per network pass during the
+            iteration (:func:`~torchrl_collab.modules.row_chunks`, for networks
+            built by :mod:`torchrl_collab.modules`): the same values and
+            gradients as one pass, up to float rounding, and faster on a CPU
+            for large minibatches (the hidden layers of a chunk stay in the
+            cache). ``None``: each minibatch in one pass. Defaults to ``8192``.
     """
 
     requires_budgets: bool = False
@@ -143,8 +149,12 @@ class SequentialUpdate(nn.Module):
         mask_key: NestedKey | None = ("collector", "mask"),
         seed: int | None = None,
         extra_cost_critics: Mapping[str, TensorDictModule] | None = None,
+        chunk_size: int | None = 8192,
     ):
         super().__init__()
+        if chunk_size is not None:
+            check_int("chunk_size", chunk_size)
+        self.chunk_size = chunk_size
         if budget_horizon not in BUDGET_HORIZONS:
             raise ValueError(
                 f"budget_horizon must be one of {BUDGET_HORIZONS}, got {budget_horizon!r}."
@@ -354,6 +364,10 @@ class SequentialUpdate(nn.Module):
         update order), ``"agents"`` (a ``[n_agents]`` tensordict indexed by
         agent, not by order), ``"critic"`` and ``"skipped_steps"``.
         """
+        with row_chunks(self.chunk_size):
+            return self._iterate(batch, budgets)
+
+    def _iterate(self, batch: TensorDictBase, budgets) -> TensorDict:
         if not isinstance(batch, TensorDictBase):
             raise TypeError(f"batch must be a TensorDict [*B, T], got {type(batch).__name__}.")
         if batch.batch_dims < 1 or batch.batch_size.numel() == 0:
