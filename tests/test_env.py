@@ -227,6 +227,41 @@ def test_side_by_side_team_is_wider_than_the_gate_and_in_line_team_passes():
     assert td["terminated"].all()  # and it arrives
 
 
+def test_collision_points_are_those_that_touched_during_any_substep():
+    """The collision entries are 1 where a point's contact sensor found a contact at any of
+    the step's substeps (the max over the substeps' records; the env sums them)."""
+    gate = make_scene("gate")
+    scene = TransportScene(
+        name="gate_fixed",
+        obstacles=gate.obstacles,
+        start=Region((-2.0, -0.5), (-1.0, 0.5)),
+        destination=gate.destination,
+        bounds=gate.bounds,
+        heading_range=(math.pi / 2, math.pi / 2),  # the rod across the gate: it hits the posts
+        robot_yaw_range=(0.0, 0.0),
+    )
+    env = make_env(scene, num_envs=4, seed=0)
+    base = env.base_env
+    model = base.mj_model
+    robot_adr = [
+        int(model.sensor(f"robot{i}_point{q}_contact").adr[0]) for i in range(2) for q in range(4)
+    ]
+    payload_adr = [int(model.sensor("payload_point0_contact").adr[0])]
+    td = env.reset()
+    touched = 0
+    for _ in range(25):
+        td.set(("agents", "action"), torch.tensor([[[1.0, 0.0, 0.0]] * 2] * 4))
+        td = env.step(td)
+        record = torch.from_numpy(base._record["sensordata"])  # [B, substeps, sensors]
+        expected = record.amax(1) > 0
+        out = td["next"]
+        assert torch.equal(out["agents", "collision"], expected[:, robot_adr].float().view(4, 2, 4))
+        assert torch.equal(out["payload", "collision"], expected[:, payload_adr].float())
+        touched += int(out["agents", "collision"].sum() + out["payload", "collision"].sum())
+        td = td["next"]
+    assert touched > 0
+
+
 def test_physics_failure_resets_only_that_env_and_never_leaks_nan():
     env = make_env("gate", num_envs=3, seed=0)
     td = env.reset()

@@ -420,6 +420,8 @@ class PlanarTeamModel:
 
     name = "planar"
     gravity = False
+    #: planar bases never fall: the env skips :meth:`fallen` (all False) at every step
+    can_fall = False
     default_timestep = 0.0175
     #: range-finder rays, in the robot body's frame: above the robots, under the payload
     range_height = RANGE_HEIGHT - ROBOT_HEIGHT
@@ -451,20 +453,22 @@ class PlanarTeamModel:
         self.yaw_v = torch.tensor([vadr(f"robot{i}_yaw") for i in range(n)])
         self.payload_q = torch.tensor([qadr("payload_x"), qadr("payload_y"), qadr("payload_yaw")])
 
+    # index_select, not qpos[:, index]: the same columns, at a fraction of the cost on small rows
     def pose(self, qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The robots' planar position ``[B, n, 2]`` and yaw ``[B, n]``."""
-        return qpos[:, self.xy_q].view(qpos.shape[0], -1, 2), qpos[:, self.yaw_q]
+        position = qpos.index_select(1, self.xy_q).view(qpos.shape[0], -1, 2)
+        return position, qpos.index_select(1, self.yaw_q)
 
     def read(self, qpos: torch.Tensor, qvel: torch.Tensor):
         """Planar position ``[B, n, 2]``, yaw ``[B, n, 1]``, velocity ``[B, n, 2]``, yaw
         rate ``[B, n, 1]`` of the robots and the payload's ``(x, y, yaw)`` ``[B, 3]``."""
         B, n = qpos.shape[0], self.team.n_robots
         return (
-            qpos[:, self.xy_q].view(B, n, 2),
-            qpos[:, self.yaw_q].unsqueeze(-1),
-            qvel[:, self.xy_v].view(B, n, 2),
-            qvel[:, self.yaw_v].unsqueeze(-1),
-            qpos[:, self.payload_q],
+            qpos.index_select(1, self.xy_q).view(B, n, 2),
+            qpos.index_select(1, self.yaw_q).unsqueeze(-1),
+            qvel.index_select(1, self.xy_v).view(B, n, 2),
+            qvel.index_select(1, self.yaw_v).unsqueeze(-1),
+            qpos.index_select(1, self.payload_q),
         )
 
     def fallen(self, qpos: torch.Tensor) -> torch.Tensor:

@@ -46,6 +46,12 @@ def _check_weight(owner: str, name: str, value: float) -> float:
     return value
 
 
+def _distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``|a - b|`` over the last dimension, ``[*B, 1]`` (``Tensor.norm``'s value, without its
+    Python dispatch)."""
+    return torch.linalg.vector_norm(a - b, dim=-1, keepdim=True)
+
+
 def _batch_shape(next_tensordict: TensorDictBase, team_key: NestedKey) -> torch.Size:
     # the team signal is [*B, n_agents, 1]
     return next_tensordict.get(team_key).shape[:-2]
@@ -139,8 +145,8 @@ class MoveForwardReward(_TeamTerm):
 
     def term(self, tensordict, next_tensordict):
         destination = next_tensordict.get(self.destination_key)
-        before = (tensordict.get(self.position_key) - destination).norm(dim=-1, keepdim=True)
-        after = (next_tensordict.get(self.position_key) - destination).norm(dim=-1, keepdim=True)
+        before = _distance(tensordict.get(self.position_key), destination)
+        after = _distance(next_tensordict.get(self.position_key), destination)
         return (after < before) * self.weight  # bool * float -> float32
 
 
@@ -190,9 +196,9 @@ class DestinationReward(_TeamTerm):
         self.step_count_key = step_count_key
 
     def term(self, tensordict, next_tensordict):
-        distance = (
-            next_tensordict.get(self.position_key) - next_tensordict.get(self.destination_key)
-        ).norm(dim=-1, keepdim=True)
+        distance = _distance(
+            next_tensordict.get(self.position_key), next_tensordict.get(self.destination_key)
+        )
         inside = distance < self.radius
         if self.hold_steps is None:
             return inside * self.weight
@@ -228,23 +234,25 @@ class OpposingCommandCost(_TeamTerm):
         )
         self.weight = _check_weight("OpposingCommandCost", "weight", weight)
         self.command_key, self.position_key = command_key, position_key
-        self._pairs: dict[int, torch.Tensor] = {}
+        self._pairs: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    def _pair_index(self, n: int, device) -> torch.Tensor:
-        if n not in self._pairs:
-            self._pairs[n] = torch.tensor(
-                list(itertools.combinations(range(n), 2)), dtype=torch.long
-            ).reshape(-1, 2)
-        return self._pairs[n].to(device)
+    def _pair_index(self, n: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """The first and the second robot of every pair, ``[P]`` each (cached per ``n``)."""
+        key = (n, device)
+        if key not in self._pairs:
+            pairs = torch.tensor(list(itertools.combinations(range(n), 2)), dtype=torch.long)
+            pairs = pairs.reshape(-1, 2).to(device)
+            self._pairs[key] = (pairs[:, 0].contiguous(), pairs[:, 1].contiguous())
+        return self._pairs[key]
 
     def term(self, tensordict, next_tensordict):
         command = next_tensordict.get(self.command_key)
         position = tensordict.get(self.position_key)
-        pairs = self._pair_index(position.shape[-2], position.device)
-        first, second = pairs[:, 0], pairs[:, 1]
-        link = position[..., second, :] - position[..., first, :]  # [*B, P, 2]
-        along_first = (command[..., first, :] * link).sum(-1)
-        along_second = (command[..., second, :] * link).sum(-1)
+        first, second = self._pair_index(position.shape[-2], position.device)
+        # [*B, P, 2]; index_select(-2, i) is position[..., i, :], at less cost
+        link = position.index_select(-2, second) - position.index_select(-2, first)
+        along_first = (command.index_select(-2, first) * link).sum(-1)
+        along_second = (command.index_select(-2, second) * link).sum(-1)
         # the link's length scales both projections alike: the sign is what counts
         opposing = (along_first * along_second < 0).sum(-1, keepdim=True)
         return opposing * self.weight
@@ -405,6 +413,7 @@ class EpisodeMetrics(Transform):
         before = tensordict.get("episode", None)
         if before is None:  # a step from a tensordict that did not come from reset()
             before = self._fresh(tensordict.get(self.position_key))
+        before = dict(before.items())  # one pass over the running values, not a get per entry
         batch_dims = position.ndim - 1
         reward = next_tensordict.get(self.reward_key).mean(-2)
         cost = next_tensordict.get(self.cost_key).mean(-2)
@@ -413,13 +422,11 @@ class EpisodeMetrics(Transform):
             touched = touched | (next_tensordict.get(key) > 0).flatten(batch_dims).any(
                 -1, keepdim=True
             )
-        path_length = before["path_length"] + (position - tensordict.get(self.position_key)).norm(
-            dim=-1, keepdim=True
-        )
+        path_length = before["path_length"] + _distance(position, tensordict.get(self.position_key))
         start = before["start_position"]
         goal = next_tensordict.get(self.destination_key) - start
-        along = ((position - start) * goal).sum(-1, keepdim=True) / goal.norm(
-            dim=-1, keepdim=True
+        along = ((position - start) * goal).sum(-1, keepdim=True) / torch.linalg.vector_norm(
+            goal, dim=-1, keepdim=True
         ).clamp_min(1e-9)
         straightness = torch.where(path_length > 1e-9, along / path_length.clamp_min(1e-9), 0.0)
         length = before["length"] + 1
@@ -438,7 +445,7 @@ class EpisodeMetrics(Transform):
             "reward": before["reward"] + reward,
             "cost": before["cost"] + cost,
             "collided": touched,
-            "arrived": arrived.clone(),
+            "arrived": arrived,  # a new tensor already
             "fell": before["fell"] | fell_now,
             "straightness": straightness,
             # the paper counts a trial that does not arrive as the full horizon
@@ -452,7 +459,11 @@ class EpisodeMetrics(Transform):
             else before["physics_failure"] | failure,
             "start_position": start.clone(),
         }
-        next_tensordict.set("episode", TensorDict(values, batch_size=next_tensordict.batch_size))
+        # on the step's device: a device-less tensordict would be moved there leaf by leaf
+        episode = TensorDict(
+            values, batch_size=next_tensordict.batch_size, device=next_tensordict.device
+        )
+        next_tensordict.set("episode", episode)
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

@@ -283,8 +283,9 @@ class TransportEnv(EnvBase):
         if stance is not None and hasattr(self.team_model, "set_stance"):
             self.team_model.set_stance(*stance())  # a legged controller's standing pose
         sensors = [int(model.sensor(f"{p}_contact").adr[0]) for p in self._point_names]
-        self._robot_points = torch.tensor(sensors[: 4 * n])
-        self._payload_points = torch.tensor(sensors[4 * n :])
+        # every collision point in one gather: the robots' 4 n first, then the payload's
+        self._contact_points = torch.tensor(sensors)
+        self._payload_points = self._contact_points[4 * n :]
         if self.contact_positions:  # (x, y) of each point's "_where" sensor
             where = [int(model.sensor(f"{p}_where").adr[0]) for p in self._point_names]
             self._where_adr = torch.tensor(where)[:, None] + torch.arange(2)
@@ -319,15 +320,20 @@ class TransportEnv(EnvBase):
         B = self.num_envs
         self._anchors = torch.as_tensor(self.team.anchors(), dtype=torch.float64)
         # [n, 3]: each robot's own bounds (a heterogeneous team has several)
+        self._cpu = torch.device("cpu")
         self._command_high = torch.as_tensor(self.team.command_bounds, dtype=torch.float32)
+        self._command_low = -self._command_high
+        # per env (a scene family draws it at reset, in place): the views below stay live
         self._destination = torch.tensor(self.scene.destination, dtype=torch.float32).repeat(B, 1)
+        self._destination_agents = self._destination[:, None].expand(B, n, 2)
         self._step_count = torch.zeros(B, 1, dtype=torch.int64)
         self._last_position = torch.zeros(B, n, 2)
         self._collision = torch.zeros(B, n, 4)
         self._payload_collision = torch.zeros(B, 1)
         self._fell = torch.zeros(B, n, 1, dtype=torch.bool)
-        # robot i's observation lists robots i, i+1, ..., i-1
-        self._cyclic = (torch.arange(n)[:, None] + torch.arange(n)[None, :]) % n
+        # robot i's observation lists robots i, i+1, ..., i-1: blocks.index_select(1, _cyclic)
+        # holds them row after row ([B, n * n, F], viewed as [B, n, n * F])
+        self._cyclic = ((torch.arange(n)[:, None] + torch.arange(n)[None, :]) % n).reshape(-1)
         self._features = len(ROBOT_FEATURES) + self.range_rays
 
     def _make_specs(self):
@@ -429,8 +435,9 @@ class TransportEnv(EnvBase):
         self.controller.reset(ids)
         self._step_count[ids] = 0
         self._last_position[ids] = robots.to(torch.float32)
-        self._collision[ids] = self._robot_contacts(self._sensordata[ids])
-        self._payload_collision[ids] = self._payload_contacts(self._sensordata[ids])
+        robot_contacts, payload_contacts = self._contacts(self._sensordata[ids])
+        self._collision[ids] = robot_contacts.to(torch.float32)
+        self._payload_collision[ids] = payload_contacts.to(torch.float32)
         self._fell[ids] = False
         if self.contact_positions:
             self._contact_xy[ids] = 0.0
@@ -468,42 +475,51 @@ class TransportEnv(EnvBase):
                 f"('agents', 'action') must have shape {[self.num_envs, self.n_agents, 3]}, "
                 f"got {list(action.shape)}"
             )
-        if not bool(torch.isfinite(action).all()):
+        if not _all_finite(action):
             finite = torch.isfinite(action).reshape(self.num_envs, -1).all(-1)
             bad = (~finite).nonzero().squeeze(-1).tolist()
             raise ValueError(f"non-finite ('agents', 'action') in envs {bad}")
-        command = action.to("cpu", torch.float32).clamp(-self._command_high, self._command_high)
+        command = action.to("cpu", torch.float32).clamp(self._command_low, self._command_high)
         position, yaw = self.team_model.pose(self._qpos)
         yaw = yaw.to(torch.float32)
         self.controller.apply(command)
         self._last_position.copy_(position)
 
         np.copyto(self._saved_state, self._state_np)
-        failed = np.zeros(self.num_envs, dtype=bool)
+        error_ids = None
         try:
             self.controller.advance(
                 self.batch, self.frame_skip, record=("sensordata",), out=self._record
             )
         except mujoco.batch.SimulationError as err:
-            failed[err.ids] = True
-        # Warning counters start at zero at every reset and recovery, so any count is new.
-        failed |= self._warning_np[:, :, 1].any(-1)
-        failed |= ~np.isfinite(self._state_np.sum(-1))  # a NaN or inf anywhere in the row
-        if failed.any():
-            self._recover(np.flatnonzero(failed))
-        self._fell.copy_(self.team_model.fallen(self._qpos).unsqueeze(-1))
+            error_ids = err.ids
+        # Warning counters start at zero at every reset and recovery, so any count is new;
+        # the state's row sum is non-finite for a NaN or inf anywhere in the row. The common
+        # case, no warning and a finite sum over the whole batch, needs no per-env pass.
+        warnings_np = self._warning_np[:, :, 1]
+        if error_ids is None and not warnings_np.any() and np.isfinite(self._state_np.sum()):
+            failed = np.zeros(self.num_envs, dtype=bool)  # a new array: it becomes an output
+        else:
+            failed = warnings_np.any(-1) | ~np.isfinite(self._state_np.sum(-1))
+            if error_ids is not None:
+                failed[error_ids] = True
+            if failed.any():
+                self._recover(np.flatnonzero(failed))
+        if getattr(self.team_model, "can_fall", True):  # planar bases never fall
+            self._fell.copy_(self.team_model.fallen(self._qpos).unsqueeze(-1))
 
-        contacts = self._recorded.amax(1)  # any contact during the step's substeps
-        self._collision.copy_(self._robot_contacts(contacts))
-        self._payload_collision.copy_(self._payload_contacts(contacts))
+        # Any contact during the step's substeps: a contact sensor counts the contacts it
+        # found (>= 0), so the substeps' sum is > 0 exactly where their max is (NaN: neither),
+        # and the sum over the substep dimension is the cheaper reduction.
+        robot_contacts, payload_contacts = self._contacts(self._recorded.sum(1))
+        self._collision.copy_(robot_contacts)
+        self._payload_collision.copy_(payload_contacts)
         if self.contact_positions:
             self._contact_xy.copy_(self._first_contact_positions())
         self._step_count += 1
         c, s = yaw.cos(), yaw.sin()
-        linear_command = torch.stack(
-            [c * command[..., 0] - s * command[..., 1], s * command[..., 0] + c * command[..., 1]],
-            -1,
-        )
+        vx, vy = command[..., 0], command[..., 1]
+        linear_command = torch.stack([c * vx - s * vy, s * vx + c * vy], -1)
         return self._observe(
             linear_command=linear_command, failed=torch.from_numpy(failed)[:, None]
         )
@@ -522,24 +538,26 @@ class TransportEnv(EnvBase):
             self._place(torch.from_numpy(broken))
 
     # ------------------------------------------------------------ observing
-    def _robot_contacts(self, sensordata: torch.Tensor) -> torch.Tensor:
-        return (sensordata[:, self._robot_points] > 0).to(torch.float32).view(-1, self.n_agents, 4)
+    def _contacts(self, sensordata: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which collision points touch, as bools: the robots' ``[k, n, 4]``, the payload's
+        ``[k, 1]``."""
+        hit = sensordata.index_select(1, self._contact_points) > 0
+        robots = hit[:, : 4 * self.n_agents].view(-1, self.n_agents, 4)
+        if not len(self._payload_points):
+            return robots, torch.zeros(sensordata.shape[0], 1, dtype=torch.bool)
+        return robots, hit[:, 4 * self.n_agents :].any(-1, keepdim=True)
 
     def _first_contact_positions(self) -> torch.Tensor:
         """``[B, points, 2]``: where each collision point first touched during the step
         (0 where it did not), from the recorded substeps."""
-        points = torch.cat([self._robot_points, self._payload_points])
-        found = self._recorded[:, :, points] > 0  # [B, S, P]
+        recorded = self._recorded  # [B, S, sensordata]
+        B, S = recorded.shape[:2]
+        found = recorded.index_select(2, self._contact_points) > 0  # [B, S, P]
         first = found.to(torch.uint8).argmax(1)  # first substep in contact (0 if none)
-        where = self._recorded[:, :, self._where_adr]  # [B, S, P, 2]
+        where = recorded.index_select(2, self._where_adr.view(-1)).view(B, S, -1, 2)
         index = first[:, None, :, None].expand(-1, 1, -1, 2)
         xy = where.gather(1, index).squeeze(1).to(torch.float32)
         return torch.where(found.any(1, keepdim=True).transpose(1, 2), xy, 0.0)
-
-    def _payload_contacts(self, sensordata: torch.Tensor) -> torch.Tensor:
-        if not len(self._payload_points):
-            return torch.zeros(sensordata.shape[0], 1)
-        return (sensordata[:, self._payload_points] > 0).any(-1, keepdim=True).to(torch.float32)
 
     def _observe(
         self,
@@ -555,7 +573,7 @@ class TransportEnv(EnvBase):
         heading = torch.cat([yaw, payload[:, 2:3, None]], 1)  # robots' yaws, then the payload's
         cos, sin = heading.cos(), heading.sin()  # [B, n + 1, 1]
         parts = [
-            self._destination[:, None].expand(B, n, 2),
+            self._destination_agents,
             position,
             self._last_position,
             velocity,
@@ -572,7 +590,7 @@ class TransportEnv(EnvBase):
             ranges = torch.where(ranges < 0, self.range_cutoff, ranges)
             parts.append(ranges)
         blocks = torch.cat(parts, -1)  # [B, n, F]
-        observation = blocks[:, self._cyclic].reshape(B, n, -1)
+        observation = blocks.index_select(1, self._cyclic).view(B, n, -1)
         elapsed = self._step_count.to(torch.float32) / self.max_steps
         payload_position = payload[:, :2]
         state = torch.cat(
@@ -605,9 +623,10 @@ class TransportEnv(EnvBase):
             "step_count": self._step_count.clone(),
         }
         if reset_ids is None:
-            arrived = (payload_position - self._destination).norm(
-                dim=-1, keepdim=True
-            ) < self.arrival_radius
+            arrived = (
+                torch.linalg.vector_norm(payload_position - self._destination, dim=-1, keepdim=True)
+                < self.arrival_radius
+            )
             fell = self._fell.any(1)
             terminated = (arrived | fell) & ~failed
             truncated = ((self._step_count >= self.max_steps) | failed) & ~terminated
@@ -630,9 +649,12 @@ class TransportEnv(EnvBase):
             robots_xy = self._contact_xy[:, : 4 * n].reshape(B, n, 4, 2).clone()
             agents["contact_position"] = robots_xy
             out["payload"]["contact_position"] = self._contact_xy[:, 4 * n :].clone()
-        out["agents"] = TensorDict(agents, batch_size=(B, n))
-        td = TensorDict(out, batch_size=(B,))
-        if self.device != torch.device("cpu"):
+        # Built on the CPU device, not device-less: EnvBase puts the step's output under the
+        # input's "next", and a device-less tensordict would be moved there leaf by leaf.
+        cpu = self._cpu
+        out["agents"] = TensorDict(agents, batch_size=(B, n), device=cpu)
+        td = TensorDict(out, batch_size=(B,), device=cpu)
+        if self.device != cpu:
             td = td.to(self.device, non_blocking=True)
         return td
 
@@ -686,6 +708,14 @@ def _default_controller(robot: str) -> LowLevelController:
 
         return Go2GaitController()
     return PlanarVelocityController()
+
+
+def _all_finite(tensor: torch.Tensor) -> bool:
+    """``bool(torch.isfinite(tensor).all())``; through NumPy for a small CPU float tensor, where
+    the check costs a fraction of torch's."""
+    if tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64):
+        return bool(np.isfinite(tensor.detach().numpy()).all())
+    return bool(torch.isfinite(tensor).all())
 
 
 def _read_only_tensor(array: np.ndarray) -> torch.Tensor:
