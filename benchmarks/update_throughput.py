@@ -147,7 +147,7 @@ def main():
     )
     print(f"sequential HAPPO-Lagrangian : {h:10.0f} samples/s  (runs: {runs(happo_rates)})")
     print(f"TorchRL MAPPOLoss           : {m:10.0f} samples/s  (runs: {runs(mappo_rates)})")
-    print(f"ratio HAPPO-L / MAPPO       : {h / m:10.2f}  (goal >= 0.70)")
+    print(f"ratio HAPPO-L / MAPPO       : {h / m:10.2f}  (goal >= 0.90, issue 11)")
 
 
 if __name__ == "__main__":

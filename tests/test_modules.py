@@ -248,3 +248,25 @@ def test_row_chunks_scope_is_the_block_and_state_dict_keys_are_sequentials():
     net(torch.randn(6, 4))
     hook.remove()
     assert passes == [6, 2, 2, 2, 6]
+
+
+@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
+def test_row_chunks_in_place_activations_change_no_bit(activation, monkeypatch):
+    """A chunk's activations run in place on the Linear outputs: the same values and
+    gradients, bit for bit, as the chunks with out-of-place activations."""
+    from torchrl_collab import modules
+
+    torch.manual_seed(0)
+    net = make_mlp(7, 3, num_cells=[16, 16], activation_class=activation)
+    x = torch.randn(40, 7)
+    results = []
+    for in_place in (True, False):
+        if not in_place:
+            monkeypatch.setattr(modules, "_IN_PLACE", {})
+        with row_chunks(16):
+            out = net(x)
+            grads = torch.autograd.grad(out.square().sum(), list(net.parameters()))
+        results.append((out, grads))
+    (out, grads), (reference, reference_grads) = results
+    assert torch.equal(out, reference)
+    assert all(torch.equal(g, h) for g, h in zip(grads, reference_grads, strict=True))

@@ -118,8 +118,10 @@ def row_chunks(size: int | None) -> Iterator[None]:
     keep each hidden layer in the cache and in memory the allocator reuses,
     where one pass over tens of thousands of rows writes every hidden layer to
     fresh memory (page faults) and reads it back; the sequential updates run
-    their passes this way (their ``chunk_size``). CUDA tensors, and batches of
-    at most ``size`` rows, run in one pass; ``None`` turns chunking off.
+    their passes this way (their ``chunk_size``). Within a chunk the activations
+    run in place on the ``Linear`` outputs (bit for bit the same values and
+    gradients). CUDA tensors run in one pass as usual, batches of at most
+    ``size`` rows in one chunk pass; ``None`` turns chunking off.
 
     Example:
         >>> from tensordict import TensorDict
@@ -146,15 +148,20 @@ class _RowChunked:
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         size = _ROW_CHUNK.get()
-        forward = super().forward
         if size is None or len(inputs) != 1:
-            return forward(*inputs)
+            return super().forward(*inputs)
         x = inputs[0]
-        if x.ndim < 2 or x.device.type != "cpu" or x.shape[:-1].numel() <= size:
-            return forward(x)
+        if x.ndim < 2 or x.device.type != "cpu":
+            return super().forward(x)
+        if x.shape[:-1].numel() <= size:
+            return self._chunk_pass(x)
         rows = x.reshape(-1, x.shape[-1])
-        out = torch.cat([forward(part) for part in rows.split(size)])
+        out = torch.cat([self._chunk_pass(part) for part in rows.split(size)])
         return out.view(*x.shape[:-1], out.shape[-1])
+
+    def _chunk_pass(self, x: torch.Tensor) -> torch.Tensor:
+        """One pass over a chunk (at most the chunk size rows)."""
+        return super().forward(x)
 
 
 class _NormalizedMLP(_RowChunked, nn.Sequential):
@@ -164,8 +171,28 @@ class _NormalizedMLP(_RowChunked, nn.Sequential):
     """
 
 
+#: activations that a chunk's pass applies in place on the output of the ``Linear`` before
+#: them: that output is a fresh tensor no one else holds, and neither ``Linear``'s backward
+#: (its input and weight) nor the activation's (its result) needs the value it overwrites
+_IN_PLACE = {nn.ReLU: torch.relu_, nn.Tanh: torch.tanh_}
+
+
 class _MLP(_RowChunked, MLP):
-    """TorchRL's :class:`~torchrl.modules.MLP`, run in chunks under :func:`row_chunks`."""
+    """TorchRL's :class:`~torchrl.modules.MLP`, run in chunks under :func:`row_chunks`.
+
+    Within a chunk the activations after each ``Linear`` run in place (the same values and
+    gradients): the chunk's hidden layer is then written once and stays in the cache.
+    """
+
+    def _chunk_pass(self, x: torch.Tensor) -> torch.Tensor:
+        after_linear = False
+        for layer in self:
+            in_place = _IN_PLACE.get(type(layer)) if after_linear else None
+            x = in_place(x) if in_place is not None else layer(x)
+            after_linear = type(layer) is nn.Linear
+        if self._reshape_out:
+            x = x.view(*x.shape[:-1], *self.out_features)
+        return x
 
 
 def _orthogonal_init(mlp: nn.Module, *, hidden_gain: float, output_gain: float) -> None:
