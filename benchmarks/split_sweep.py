@@ -53,6 +53,7 @@ from torchrl_collab.comparison import (
     load_run_config,
     outcome_matrix,
     paired_difference,
+    parse_script_args,
     run_dir_name,
     select_runs,
 )
@@ -366,15 +367,9 @@ def markdown(data: dict) -> str:
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
-    ours, rest = parser.parse_known_args(argv)
-    if "-h" in rest or "--help" in rest:
-        parser.print_help()
-        print("\nTraining flags shared by every run:")
-        parse_config(rest, description=__doc__, defaults=TrainConfig())
-    check_args(parser, ours, rest)
-    out_dir = Path(ours.out_dir)
-    if not ours.table_only:
-        out_dir.mkdir(parents=True, exist_ok=True)
+    ours, rest, out_dir = parse_script_args(
+        parser, argv, description=__doc__, check_args=check_args
+    )
     try:
         results, shares = collect(ours, rest, out_dir)
     except (RunMismatch, RunNotReady, FileNotFoundError, ValueError) as err:

@@ -58,6 +58,7 @@ from torchrl_collab.training import CHECKPOINT, TrainConfig, train_method
 
 __all__ = [
     "EXECUTION_FIELDS",
+    "parse_script_args",
     "check_run_config",
     "check_same_experiment",
     "collect_runs",
@@ -597,3 +598,24 @@ def format_interval(value: Mapping | None, digits: int = 1) -> str:
         return "?" if v is None else f"{v:.{digits}f}"
 
     return f"{number(value['estimate'])} [{number(value['ci_low'])}, {number(value['ci_high'])}]"
+
+
+def parse_script_args(parser, argv, *, description: str, check_args):
+    """Split ``argv`` into the script's own flags and the training flags every run shares.
+
+    ``--help`` prints both sets (the second through :func:`parse_config`, which exits);
+    ``check_args(parser, ours, rest)`` then validates them. Returns ``(ours, rest,
+    out_dir)``; ``out_dir`` is created unless ``--table-only`` (which trains nothing).
+    """
+    from torchrl_collab.training import TrainConfig, parse_config
+
+    ours, rest = parser.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        parser.print_help()
+        print("\nTraining flags shared by every run:")
+        parse_config(rest, description=description, defaults=TrainConfig())
+    check_args(parser, ours, rest)
+    out_dir = Path(ours.out_dir)
+    if not ours.table_only:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    return ours, rest, out_dir
