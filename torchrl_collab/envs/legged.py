@@ -42,7 +42,8 @@ FALL_HEIGHT = 0.15
 #: A trunk tilted more than this from upright (rad, about 40 degrees) is a fall.
 FALL_TILT = 0.7
 #: Height of the range-finder rays over the floor, m: above the rod (top at 0.50 m) and
-#: below the obstacles' tops (0.6 m), so rays see obstacles and never the team.
+#: below the obstacles' tops (0.6 m), so a ray meets obstacles only. The rays stay
+#: horizontal when the trunk tilts (:mod:`~torchrl_collab.envs.ranging`).
 LEGGED_RANGE_HEIGHT = 0.55
 
 

@@ -30,8 +30,9 @@ OBSTACLE_BIT = 2
 ROBOT_HEIGHT = 0.2
 PAYLOAD_HEIGHT = 0.4
 OBSTACLE_HEIGHT = 0.6
-#: Height of range-finder rays: above the robots' tops (0.25 m) and below the
-#: payload's underside (0.35 m), so rays see obstacles and never the team.
+#: Height of the range-finder rays: above the robots' tops (0.25 m), below the payload's
+#: underside (0.35 m) and the obstacles' tops, so a ray meets obstacles only, and only
+#: their vertical sides (what :mod:`~torchrl_collab.envs.ranging` casts against).
 RANGE_HEIGHT = 0.3
 
 
@@ -373,33 +374,6 @@ def add_contact_position_sensors(
     return out
 
 
-def add_range_sensors(
-    root: mjcf.RootElement,
-    team: TeamSpec,
-    num_rays: int,
-    cutoff: float,
-    height: float = RANGE_HEIGHT - ROBOT_HEIGHT,
-):
-    """``num_rays`` horizontal range finders per robot, evenly spread in its body frame,
-    ``height`` above the body's origin."""
-    for i in range(team.n_robots):
-        body = root.find("body", f"robot{i}")
-        for r in range(num_rays):
-            heading = 2 * math.pi * r / num_rays
-            # A range finder looks along its site's +z axis: point it horizontally.
-            body.add(
-                "site",
-                name=f"robot{i}_ray{r}",
-                pos=[0, 0, height],
-                zaxis=[math.cos(heading), math.sin(heading), 0],
-                size=[0.01],
-                rgba=[0, 1, 0, 0.2],
-            )
-            root.sensor.add(
-                "rangefinder", name=f"robot{i}_ray{r}", site=f"robot{i}_ray{r}", cutoff=cutoff
-            )
-
-
 def _payload_segments(anchors: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     n = len(anchors)
     if n < 2:
@@ -423,7 +397,8 @@ class PlanarTeamModel:
     #: planar bases never fall: the env skips :meth:`fallen` (all False) at every step
     can_fall = False
     default_timestep = 0.0175
-    #: range-finder rays, in the robot body's frame: above the robots, under the payload
+    #: the range-finder rays' height in the robot body's frame (above the robots, under
+    #: the payload), for a check against MuJoCo's own rays
     range_height = RANGE_HEIGHT - ROBOT_HEIGHT
     #: contact sensors match any contact in their sites (only obstacles can touch the team)
     obstacle_body = None

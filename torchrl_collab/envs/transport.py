@@ -22,13 +22,13 @@ from torchrl.envs import EnvBase
 
 from torchrl_collab.envs._mjcf import mjcf
 from torchrl_collab.envs.controllers import LowLevelController, PlanarVelocityController
+from torchrl_collab.envs.ranging import PlanarRangeFinders
 from torchrl_collab.envs.scenes import ObstacleGeometry, SceneLayout, TransportScene, make_scene
 from torchrl_collab.envs.team import (
     PlanarTeamModel,
     TeamSpec,
     add_collision_sensors,
     add_contact_position_sensors,
-    add_range_sensors,
     make_team,
 )
 
@@ -90,7 +90,9 @@ class TransportEnv(EnvBase):
     - With ``range_rays = R > 0``: ``("agents", "ranges")`` ``[B, n, R]``, the range
       finders' readings in m, in ``[0, range_cutoff]`` (``range_cutoff`` when nothing
       is in reach), ray ``r`` at ``2 pi r / R`` from the robot's heading (counter-clockwise),
-      ``range_height`` above its base: the same values as in the observation blocks.
+      horizontal, cast against the obstacles once per step
+      (:class:`~torchrl_collab.envs.ranging.PlanarRangeFinders`): the same values as in
+      the observation blocks.
     - ``"state"``: ``[B, n * F + 5]``: every robot's block in robot order, the
       payload's ``(x, y, cos yaw, sin yaw)`` and the elapsed fraction of the
       step limit (truncation is then predictable for a critic).
@@ -266,14 +268,6 @@ class TransportEnv(EnvBase):
         self._point_names = add_collision_sensors(root, self.team, self.team_model.obstacle_body)
         if self.contact_positions:
             add_contact_position_sensors(root, self._point_names, self.team_model.obstacle_body)
-        if self.range_rays:
-            add_range_sensors(
-                root,
-                self.team,
-                self.range_rays,
-                self.range_cutoff,
-                height=self.team_model.range_height,
-            )
         return root
 
     def _bind(self):
@@ -290,14 +284,6 @@ class TransportEnv(EnvBase):
             where = [int(model.sensor(f"{p}_where").adr[0]) for p in self._point_names]
             self._where_adr = torch.tensor(where)[:, None] + torch.arange(2)
             self._contact_xy = torch.zeros(self.num_envs, len(where), 2)
-        self._ray_adr = torch.tensor(
-            [
-                int(model.sensor(f"robot{i}_ray{r}").adr[0])
-                for i in range(n)
-                for r in range(self.range_rays)
-            ],
-            dtype=torch.long,
-        )
 
         self.controller.bind(batch, model, n)
         self._qpos = torch.from_numpy(batch.bind("qpos"))
@@ -316,6 +302,13 @@ class TransportEnv(EnvBase):
         if self._movable_names:
             self._geom_pos = self._expanded("geom_pos")
             self._movable_ids = torch.tensor([model.geom(g).id for g in self._movable_names])
+        # cast in torch once per control step (see ranging.py for why not MuJoCo's sensors)
+        self.range_finders = (
+            PlanarRangeFinders(self.range_rays, self.range_cutoff, self.obstacle_geometry)
+            if self.range_rays
+            else None
+        )
+        self._movable_columns = len(self.scene.obstacles) + torch.arange(len(self._movable_names))
 
         B = self.num_envs
         self._anchors = torch.as_tensor(self.team.anchors(), dtype=torch.float64)
@@ -460,6 +453,10 @@ class TransportEnv(EnvBase):
             self._expanded("geom_quat")[rows, geoms] = quat
         if layout.destination is not None:
             self._destination[ids] = layout.destination.to(torch.float32)
+        if self.range_finders is not None:
+            self.range_finders.place(
+                ids, self._movable_columns, layout.centre, layout.half_size, layout.yaw
+            )
 
     def _expanded(self, field: str) -> torch.Tensor:
         """The per-simulation values of a model field, as a live tensor (expanded once)."""
@@ -583,11 +580,7 @@ class TransportEnv(EnvBase):
             self._collision,
         ]
         if self.range_rays:
-            ranges = (
-                self._sensordata[:, self._ray_adr].to(torch.float32).view(B, n, self.range_rays)
-            )
-            # a range finder reads -1 when nothing is within its cutoff
-            ranges = torch.where(ranges < 0, self.range_cutoff, ranges)
+            ranges = self.range_finders(position, yaw.squeeze(-1))
             parts.append(ranges)
         blocks = torch.cat(parts, -1)  # [B, n, F]
         observation = blocks.index_select(1, self._cyclic).view(B, n, -1)
