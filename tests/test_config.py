@@ -611,3 +611,23 @@ def test_scene_defaults_table_holds_valid_fields_for_every_scene():
         TrainConfig(scene=scene, **entries)  # every entry is a valid value of its field
     with pytest.raises(ValueError, match="unknown fields \\['frames'\\]"):
         scene_defaults("gate", set(), {"gate": {"frames": 1}})
+
+
+def test_resume_takes_only_execution_settings_from_the_command_line(tmp_path):
+    TrainConfig(num_threads=1, total_frames=600, seed=3).save(tmp_path / "config.json")
+    resumed = parse_config(
+        ["--resume", str(tmp_path), "--num-threads", "2", "--total-frames", "9", "--seed", "5"],
+        description="",
+        defaults=TrainConfig(),
+    )
+    # threads may change (the same states either way); what the run computes may not
+    assert resumed.num_threads == 2
+    assert (resumed.total_frames, resumed.seed) == (600, 3)
+    kept = parse_config(["--resume", str(tmp_path)], description="", defaults=TrainConfig())
+    assert kept.num_threads == 1  # not the command line's default (0)
+    with pytest.raises(SystemExit):
+        parse_config(
+            ["--resume", str(tmp_path), "--num-threads", "-2"],
+            description="",
+            defaults=TrainConfig(),
+        )

@@ -503,6 +503,12 @@ def scene_defaults(scene: str, explicit: set[str], table: dict | None = None) ->
     return {k: v for k, v in entries.items() if k not in explicit}
 
 
+#: What ``--resume`` takes from the command line over the saved config: how the run is
+#: executed, not what it computes (a batch's simulations give the same states whatever
+#: the number of MuJoCo threads; a restarted Ray cluster may listen at a new address).
+RESUME_MAY_CHANGE = frozenset({"num_threads", "ray_address"})
+
+
 def _explicit_fields(parser: argparse.ArgumentParser, argv: list[str] | None) -> set[str]:
     """The fields whose flag appears in ``argv`` (parsed onto a namespace of sentinels)."""
     unset = object()
@@ -517,7 +523,9 @@ def parse_config(argv: list[str] | None, *, description: str, defaults: TrainCon
     The scene's entries of :data:`SCENE_DEFAULTS` replace the recipe's defaults of
     the flags not given in ``argv``; ``config.scene_defaults`` records them.
     With ``--resume RUN_DIR`` the saved ``config.json`` of that run is loaded
-    instead, so the continued run uses exactly the same hyperparameters.
+    instead, so the continued run uses exactly the same hyperparameters; only how it
+    runs may change (:data:`RESUME_MAY_CHANGE`: MuJoCo threads, the Ray address; the
+    progress bar is always the command line's), which leaves the results as they were.
 
     Examples:
         >>> cfg = parse_config(["--num-envs", "8", "--hidden", "64", "64"],
@@ -541,13 +549,13 @@ def parse_config(argv: list[str] | None, *, description: str, defaults: TrainCon
             parser.error(f"--resume: no config.json in {values['resume']!r}")
         config = TrainConfig.load(saved)
         config.resume, config.run_dir = values["resume"], values["resume"]
+        for name in RESUME_MAY_CHANGE & _explicit_fields(parser, argv):
+            setattr(config, name, values[name])
         config.progress = values["progress"]
-        if values["ray_address"]:  # a restarted Ray cluster may listen at a new address
-            config.ray_address = values["ray_address"]
-            try:
-                config.validate()
-            except ValueError as err:
-                parser.error(str(err))
+        try:
+            config.validate()
+        except ValueError as err:
+            parser.error(str(err))
         return config
     try:
         return TrainConfig(**values)
