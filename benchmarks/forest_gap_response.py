@@ -1,0 +1,98 @@
+"""Does a forest policy steer for the gaps? The payload's lateral position at each tree column
+against the centre of that column's middle gap, over unseen layouts.
+
+Each forest column holds two trees, one in the lower and one in the upper half of the
+strip (``torchrl_collab.envs.scenes.forest``), so the middle gap is centred at
+``g = (y_lower + y_upper) / 2``. Where the payload crosses the column's x it is at some
+``y``; over trials and columns the least-squares slope of ``y`` on ``g`` is 0 for a
+team that ignores the trees (it drives down the centre line whatever the layout) and 1
+for one that threads the middle gap through its centre. The script prints the
+evaluation row, the slope and the correlation.
+
+Usage::
+
+    python benchmarks/forest_gap_response.py --checkpoint runs/forest_s0/checkpoint.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from torchrl_collab.envs import make_team
+from torchrl_collab.evaluation import EvaluationResult, evaluate
+from torchrl_collab.training import load_checkpoint_policy, sensing_kwargs
+
+
+def gap_response(result: EvaluationResult) -> dict:
+    """Slope and correlation of the payload's y at each column on the middle gap's centre.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> layout = torch.tensor([[[1.0, -0.5], [1.0, 0.9]]])  # one column, gap centre 0.2
+        >>> paths = torch.tensor([[[0.0, 0.0], [2.0, 0.2]]])  # crosses x = 1 at y = 0.2
+        >>> response = gap_response(SimpleNamespace(obstacle_layout=layout, payload_paths=paths))
+        >>> response["pairs"], round(response["mean_abs_miss_m"], 3)
+        (1, 0.0)
+    """
+    layout, paths = result.obstacle_layout, result.payload_paths  # [T, 2 C, 2], [T, S, 2]
+    if layout is None or layout.shape[1] % 2:
+        raise ValueError("gap_response needs a forest evaluation (trees in columns of two)")
+    ys, centres = [], []
+    for c in range(layout.shape[1] // 2):
+        lower, upper = layout[:, 2 * c], layout[:, 2 * c + 1]
+        past = paths[..., 0] >= lower[:, :1]  # [T, S]: the path has reached the column's x
+        crossed = past.any(1)
+        first = past.float().argmax(1)
+        y = paths[torch.arange(len(paths)), first, 1]
+        ys.append(y[crossed])
+        centres.append(((lower[:, 1] + upper[:, 1]) / 2)[crossed])
+    y, g = torch.cat(ys).double(), torch.cat(centres).double()
+    out = {"pairs": len(y), "mean_abs_miss_m": (y - g).abs().mean().item()}
+    if len(y) > 1 and g.var() > 0:
+        cov = torch.cov(torch.stack([y, g]))
+        out["slope"] = (cov[0, 1] / cov[1, 1]).item()
+        out["correlation"] = (cov[0, 1] / (cov[0, 0] * cov[1, 1]).sqrt()).item()
+    return out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=None, help="default: the config's")
+    parser.add_argument("--num-threads", type=int, default=1)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    if args.trials < 2:
+        parser.error(f"--trials must be >= 2, got {args.trials}")
+    if not Path(args.checkpoint).is_file():
+        parser.error(f"--checkpoint: no such file {args.checkpoint!r}")
+    policy, config = load_checkpoint_policy(args.checkpoint)
+    if config.scene != "forest":
+        parser.error(f"--checkpoint: trained on {config.scene!r}, not the forest")
+    result = evaluate(
+        policy,
+        scene="forest",
+        trials=args.trials,
+        seed=config.evaluation_seed if args.seed is None else args.seed,
+        env_kwargs={
+            "num_threads": args.num_threads,
+            "team": make_team(config.team),
+            **sensing_kwargs(config),
+        },
+    )
+    row = {**result.row(), **gap_response(result), "checkpoint": args.checkpoint}
+    print(result.markdown(config.method))
+    print(json.dumps(row))
+    if args.json:
+        Path(args.json).write_text(json.dumps(row, indent=1))
+    return row
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""benchmarks/forest_gap_response.py and benchmarks/range_finders.py: their formulas, tiny runs."""
+
+import importlib.util
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _forest_result(gap_centres, crossing_y):
+    """Trials with one column each: trees at y = centre -/+ 0.6, paths crossing at ``y``."""
+    centres = torch.tensor(gap_centres)
+    layout = torch.stack(
+        [torch.stack([torch.ones_like(centres), centres + s], -1) for s in (-0.6, 0.6)], 1
+    )  # [T, 2, 2]
+    y = torch.tensor(crossing_y)
+    paths = torch.stack(
+        [torch.zeros(len(y), 2), torch.stack([torch.full_like(y, 1.5), y], -1)], 1
+    )  # [T, 2 steps, 2]
+    return SimpleNamespace(obstacle_layout=layout, payload_paths=paths)
+
+
+def test_gap_response_is_one_through_the_centres_and_zero_down_the_centre_line():
+    gap = _load("forest_gap_response").gap_response
+    centres = [-0.4, -0.1, 0.2, 0.5]
+    through = gap(_forest_result(centres, centres))
+    assert through["slope"] == pytest.approx(1.0) and through["correlation"] == pytest.approx(1.0)
+    assert through["mean_abs_miss_m"] == pytest.approx(0.0, abs=1e-6)
+    blind = gap(_forest_result(centres, [0.0, 0.01, -0.01, 0.0]))
+    assert abs(blind["slope"]) < 0.05 and blind["mean_abs_miss_m"] == pytest.approx(0.3, abs=0.01)
+    half = gap(_forest_result(centres, [0.5 * c for c in centres]))
+    assert half["slope"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="forest"):
+        gap(SimpleNamespace(obstacle_layout=None, payload_paths=torch.zeros(1, 2, 2)))
+
+
+def test_range_finder_benchmark_runs_and_mujoco_reads_what_torch_casts():
+    bench = _load("range_finders")
+    from torchrl_collab.envs import TransportEnv
+
+    env = TransportEnv("forest", num_envs=2, seed=0, range_rays=6, num_threads=1)
+    td = env.reset()
+    model = bench.with_mujoco_range_finders(env)
+    assert model.nsensor == env.mj_model.nsensor + 2 * 6
+    # the benchmark's MuJoCo sensors read what the env's torch casts read
+    import mujoco
+
+    data = mujoco.MjData(model)
+    for field in ("geom_pos",):
+        getattr(model, field)[:] = env.batch.expanded(field)[0]
+    data.qpos[:] = env.batch.bind("qpos")[0]
+    mujoco.mj_forward(model, data)
+    readings = torch.as_tensor(data.sensordata[env.mj_model.nsensordata :], dtype=torch.float32)
+    readings = torch.where(readings < 0, env.range_cutoff, readings)
+    torch.testing.assert_close(readings, td["agents", "ranges"][0].flatten(), atol=1e-4, rtol=0)
+    row = bench.measure("forest", envs=2, rays=6, rounds=1, steps=1, threads=1)
+    assert row["rays_per_robot"] == 6 and row["torch_ray_ms"] > 0
