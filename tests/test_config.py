@@ -631,3 +631,33 @@ def test_resume_takes_only_execution_settings_from_the_command_line(tmp_path):
             description="",
             defaults=TrainConfig(),
         )
+
+
+def test_a_checkpoint_of_the_scene_default_rays_of_its_day_is_read_off_its_actors(tmp_path):
+    from torchrl_collab.training import Trainer, load_checkpoint_policy
+    from torchrl_collab.training.builders import build_env, saved_range_rays
+
+    for method, rays in (("safe_happo", 3), ("mappo", 5)):
+        config = TrainConfig(
+            method=method,
+            scene="forest",
+            range_rays=rays,
+            num_envs=2,
+            num_threads=1,
+            run_dir=str(tmp_path / method),
+        )
+        env = build_env(config)
+        policy, update = build_policy_and_update(config, env)
+        assert saved_range_rays(update.state_dict(), config) == rays
+        trainer = Trainer(config, env, policy, update)
+        trainer.save_checkpoint()
+        # as an old run saved it: "-1, the scene's default", which has changed since
+        saved = torch.load(trainer.run_dir / "checkpoint.pt", weights_only=False)
+        saved["config"]["range_rays"] = -1
+        torch.save(saved, trainer.run_dir / "checkpoint.pt")
+        _, loaded = load_checkpoint_policy(trainer.run_dir / "checkpoint.pt")
+        assert loaded.range_rays == rays
+    with pytest.raises(ValueError, match="no actor weights"):
+        saved_range_rays({}, TrainConfig())
+    with pytest.raises(ValueError, match="blocks of"):
+        saved_range_rays({"policy.actors.0.w": torch.zeros(4, 7)}, TrainConfig())

@@ -307,7 +307,9 @@ def test_forest_layouts_differ_between_envs_and_resets():
     assert not torch.equal(env.obstacle_layout, first)
     # range finders see the trees: readings are in (0, cutoff]
     td = env.rollout(2)
-    ranges = td["agents", "observation"][..., len(ROBOT_FEATURES) : len(ROBOT_FEATURES) + 8]
+    rays = env.range_rays
+    assert rays == 24  # the forest's default
+    ranges = td["agents", "observation"][..., len(ROBOT_FEATURES) : len(ROBOT_FEATURES) + rays]
     assert (ranges > 0).all() and (ranges <= env.range_cutoff).all() and (ranges < 3.0).any()
 
 

@@ -583,7 +583,7 @@ def forest(
     *,
     columns: int = 3,
     tree_radius: float = 0.2,
-    range_rays: int = 8,
+    range_rays: int = 24,
 ) -> TransportScene:
     """A ``length`` x ``width`` strip with sparse trees, redrawn at every reset.
 
@@ -593,7 +593,10 @@ def forest(
     three gaps of a column add up to ``width - 4 * tree_radius``, so at least one
     is wider than a third of that (0.83 m with the defaults) and the strip is
     always passable. The robots see the trees through ``range_rays`` range
-    finders each.
+    finders each: 24 by default, 15 degrees apart, so that a tree (0.4 m across)
+    within about 1.5 m meets a ray. With 8 (45 degrees apart) a tree 1 m away can
+    fall between two rays, and the policies trained on them drove down the centre
+    line whatever the layout (README, *Beyond the gate*).
     """
     if columns < 1:
         raise ValueError(f"forest: columns must be >= 1, got {columns}")

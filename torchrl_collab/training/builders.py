@@ -24,6 +24,7 @@ from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
 from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, make_scene
 from torchrl_collab.envs.team import make_team
+from torchrl_collab.envs.transport import ROBOT_FEATURES
 from torchrl_collab.modules import make_agent_actors, make_critic
 from torchrl_collab.objectives import (
     MACPOUpdate,
@@ -59,7 +60,7 @@ def sensing_kwargs(config: TrainConfig) -> dict:
 
     Examples:
         >>> sensing_kwargs(TrainConfig(scene="forest")), sensing_kwargs(TrainConfig())
-        ({'range_rays': 8}, {'range_rays': 0})
+        ({'range_rays': 24}, {'range_rays': 0})
     """
     rays = config.range_rays if config.range_rays >= 0 else make_scene(config.scene).range_rays
     return {"range_rays": rays}
@@ -279,6 +280,32 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
     )
 
 
+def saved_range_rays(update_state: dict, config: TrainConfig) -> int:
+    """The range finders per robot that saved actors were built for: a robot's actor
+    reads ``n`` observation blocks of ``len(ROBOT_FEATURES) + R`` features, so
+    ``R = in_features / n - len(ROBOT_FEATURES)`` (``in_features`` of the first actor's
+    first weight matrix).
+
+    Examples:
+        >>> import torch
+        >>> state = {"policy.actors.0.net.0.weight": torch.zeros(128, 2 * (15 + 8))}
+        >>> saved_range_rays(state, TrainConfig(scene="forest"))
+        8
+    """
+    actor = ("policy.actors.0.", "loss.actor_network_params.")  # per-agent actors; MAPPO's
+    weights = [v for k, v in update_state.items() if k.startswith(actor) and v.dim() == 2]
+    if not weights:
+        raise ValueError("saved_range_rays: no actor weights in the saved update state")
+    n = make_team(config.team).n_robots
+    width, features = weights[0].shape[1], len(ROBOT_FEATURES)
+    if width % n or width // n < features:
+        raise ValueError(
+            f"saved_range_rays: an actor input of {width} is not {n} blocks of "
+            f"{features} + R features"
+        )
+    return width // n - features
+
+
 def load_checkpoint_policy(checkpoint: str | Path):
     """The policy of a recipe's ``checkpoint.pt`` and the :class:`TrainConfig` it was trained
     with (the saved config's fields that this version knows; the run's paths cleared)."""
@@ -286,6 +313,8 @@ def load_checkpoint_policy(checkpoint: str | Path):
     known = {f for f in TrainConfig.__dataclass_fields__}
     values = {k: v for k, v in saved["config"].items() if k in known}
     config = TrainConfig(**{**values, "resume": "", "run_dir": "", "init_from": ""})
+    if config.range_rays < 0:  # "the scene's default" of its day: read it off the actors
+        config.range_rays = saved_range_rays(saved["state"]["update"], config)
     env = build_env(config, num_envs=1)
     policy, update = build_policy_and_update(config, env)
     update.load_state_dict(saved["state"]["update"])

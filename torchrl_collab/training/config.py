@@ -40,10 +40,15 @@ TRACKINGS = ("ideal", "legged")
 TEAM_NAMES = tuple(TEAMS)
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
-#: :func:`parse_config` to the flags a user did not set (see the module's docstring).
-#: Empty so far: every result in the README used the defaults; entries are filled in
-#: from training runs (e.g. ``"forest": {"total_frames": 20_000_000}``).
-SCENE_DEFAULTS: dict[str, dict[str, object]] = {scene: {} for scene in SCENE_NAMES}
+#: :func:`parse_config` to the flags a user did not set (see the module's docstring);
+#: entries come from training runs (README, *Beyond the gate*). The forest's 24 range
+#: finders are its scene's default too; the entry writes the number into the run's
+#: config, so that a later change of the scene's default cannot change what a saved run
+#: observed.
+SCENE_DEFAULTS: dict[str, dict[str, object]] = {
+    **{scene: {} for scene in SCENE_NAMES},
+    "forest": {"range_rays": 24},
+}
 
 
 @dataclass
