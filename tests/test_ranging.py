@@ -134,3 +134,9 @@ def test_readings_match_mujoco_rays_on_every_scene(scene):
             expected = _mujoco_ranges(env, k)
             torch.testing.assert_close(td["agents", "ranges"][k], expected, atol=1e-4, rtol=0)
     assert (td["agents", "ranges"] < env.range_cutoff).any()  # something was in sight
+    # a partial reset casts for the reset env (new pose, new layout) and keeps the others'
+    reset = env.reset(td.set("_reset", torch.tensor([[True], [False], [False]])))
+    for k in range(3):
+        torch.testing.assert_close(
+            reset["agents", "ranges"][k], _mujoco_ranges(env, k), atol=1e-4, rtol=0
+        )

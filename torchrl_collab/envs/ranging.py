@@ -89,22 +89,26 @@ class PlanarRangeFinders:
         if yaw is not None:
             self.yaw[rows, cols] = yaw.to(torch.float32)
 
-    def __call__(self, origin: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    def __call__(
+        self, origin: torch.Tensor, heading: torch.Tensor, envs: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Readings ``[B, n, R]`` in m of robots at ``origin`` ``[B, n, 2]`` facing ``heading``
-        ``[B, n]`` (rad, world frame)."""
+        ``[B, n]`` (rad, world frame); with ``envs`` (``[k]`` indices), of those envs only
+        (``origin`` ``[k, n, 2]``, ``heading`` ``[k, n]``)."""
         angle = heading[..., None] + self.angles  # [B, n, R]
         ux, uy = angle.cos()[..., None], angle.sin()[..., None]  # [B, n, R, 1]
         reading = torch.full(angle.shape, self.cutoff)
+        rows = slice(None) if envs is None else envs
         # what does not depend on the ray is computed per robot and obstacle ([B, n, 1, K])
         for columns, cast in ((self._circles, self._circle), (self._boxes, self._box)):
             if len(columns):
-                w = origin[:, :, None, :] - self.centre[:, None, columns]  # [B, n, K, 2]
-                t = cast(columns, w[..., 0][:, :, None], w[..., 1][:, :, None], ux, uy)
+                w = origin[:, :, None, :] - self.centre[rows][:, None, columns]  # [B, n, K, 2]
+                t = cast(rows, columns, w[..., 0][:, :, None], w[..., 1][:, :, None], ux, uy)
                 torch.minimum(reading, t.amin(-1), out=reading)
         return reading
 
-    def _circle(self, columns, wx, wy, ux, uy) -> torch.Tensor:
-        radius = self.half_size[:, None, None, columns, 0]  # [B, 1, 1, K]
+    def _circle(self, rows, columns, wx, wy, ux, uy) -> torch.Tensor:
+        radius = self.half_size[rows][:, None, None, columns, 0]  # [B, 1, 1, K]
         q = wx * wx + wy * wy - radius * radius  # > 0 outside
         b = wx * ux + wy * uy  # [B, n, R, K]
         disc = b * b - q
@@ -112,10 +116,10 @@ class PlanarRangeFinders:
         t = torch.where(q > 0, root.neg(), root).sub_(b)  # the first point on the ray
         return t.masked_fill_((disc < 0) | (t < 0), torch.inf)
 
-    def _box(self, columns, wx, wy, ux, uy) -> torch.Tensor:
-        yaw = self.yaw[:, None, None, columns]  # [B, 1, 1, K]
+    def _box(self, rows, columns, wx, wy, ux, uy) -> torch.Tensor:
+        yaw = self.yaw[rows][:, None, None, columns]  # [B, 1, 1, K]
         cos, sin = yaw.cos(), yaw.sin()
-        half = self.half_size[:, None, None, columns]
+        half = self.half_size[rows][:, None, None, columns]
         near = far = None
         # in the box's own frame, axis by axis; a zero direction component gives +-inf
         # (its slab then spans every t or none, as the limit does)

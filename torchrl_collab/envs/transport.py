@@ -309,6 +309,7 @@ class TransportEnv(EnvBase):
             else None
         )
         self._movable_columns = len(self.scene.obstacles) + torch.arange(len(self._movable_names))
+        self._ranges = torch.full((self.num_envs, n, self.range_rays), self.range_cutoff)
 
         B = self.num_envs
         self._anchors = torch.as_tensor(self.team.anchors(), dtype=torch.float64)
@@ -580,7 +581,12 @@ class TransportEnv(EnvBase):
             self._collision,
         ]
         if self.range_rays:
-            ranges = self.range_finders(position, yaw.squeeze(-1))
+            # after a step every robot has moved; after a reset only the reset ones have
+            ids = slice(None) if reset_ids is None else reset_ids
+            self._ranges[ids] = self.range_finders(
+                position[ids], yaw[ids].squeeze(-1), envs=None if reset_ids is None else ids
+            )
+            ranges = self._ranges.clone()
             parts.append(ranges)
         blocks = torch.cat(parts, -1)  # [B, n, F]
         observation = blocks.index_select(1, self._cyclic).view(B, n, -1)
