@@ -9,6 +9,11 @@ team that ignores the trees (it drives down the centre line whatever the layout)
 for one that threads the middle gap through its centre. The script prints the
 evaluation row, the slope and the correlation.
 
+It also splits the contacts by column and by the free width of that column's middle gap
+(between the two trees' surfaces): per bin, how many trials had that layout and in how
+many of them the team touched one of that column's trees (``by_gap``). A policy that
+only ever threads the middle gap collides where that gap is narrower than the team.
+
 Usage::
 
     python benchmarks/forest_gap_response.py --checkpoint runs/forest_s0/checkpoint.pt
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -60,6 +66,56 @@ def gap_response(result: EvaluationResult) -> dict:
     return out
 
 
+#: Bin edges of a middle gap's free width, m (the team is 0.31 m wide when in line).
+GAP_EDGES = (0.0, 0.6, 0.9, 1.2, math.inf)
+
+
+def contacts_by_gap(result, edges: tuple[float, ...] = GAP_EDGES) -> list[dict]:
+    """Per column and middle-gap width bin: ``trials`` with such a gap, and ``touched``,
+    those in which a contact event was on one of that column's two trees.
+
+    The free width of column ``c``'s middle gap is ``y_upper - y_lower - 2 r`` (``r``:
+    the scene's ``tree_radius``); tree ``k`` of the layout stands in column ``k // 2``.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> layout = torch.tensor([[[1.0, -0.3], [1.0, 0.3]], [[1.0, -0.9], [1.0, 0.9]]])
+        >>> labels = ("wall", "tree0", "tree1")
+        >>> atlas = SimpleNamespace(trial=torch.tensor([0, 1]), obstacle=torch.tensor([2, 0]),
+        ...                         obstacle_labels=labels)
+        >>> scene = SimpleNamespace(extras={"tree_radius": 0.2})
+        >>> rows = contacts_by_gap(SimpleNamespace(obstacle_layout=layout, contacts=atlas,
+        ...                                        scene_spec=scene))
+        >>> [(r["gap_m"], r["trials"], r["touched"]) for r in rows if r["trials"]]
+        [((0.0, 0.6), 1, 1), ((1.2, None), 1, 0)]
+    """
+    layout, atlas = result.obstacle_layout, result.contacts
+    if layout is None or layout.shape[1] % 2 or atlas is None:
+        raise ValueError("contacts_by_gap needs a forest evaluation with contacts=True")
+    radius = result.scene_spec.extras["tree_radius"]
+    trials, columns = layout.shape[0], layout.shape[1] // 2
+    first_tree = list(atlas.obstacle_labels).index("tree0")
+    on_tree = atlas.obstacle >= first_tree
+    touched = torch.zeros(trials, columns, dtype=torch.bool)
+    column = (atlas.obstacle[on_tree] - first_tree) // 2
+    touched[atlas.trial[on_tree], column] = True
+    gap = layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * radius  # [T, C]
+    rows = []
+    for c in range(columns):
+        for low, high in zip(edges[:-1], edges[1:], strict=True):
+            inside = (gap[:, c] >= low) & (gap[:, c] < high)
+            rows.append(
+                {
+                    "column": c,
+                    "gap_m": (low, high if math.isfinite(high) else None),  # None: no bound
+                    "trials": int(inside.sum()),
+                    "touched": int((touched[:, c] & inside).sum()),
+                }
+            )
+    return rows
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True)
@@ -85,9 +141,16 @@ def main(argv=None) -> dict:
             "team": make_team(config.team),
             **sensing_kwargs(config),
         },
+        contacts=True,
     )
-    row = {**result.row(), **gap_response(result), "checkpoint": args.checkpoint}
+    by_gap = contacts_by_gap(result)
+    row = {**result.row(), **gap_response(result), "by_gap": by_gap, "checkpoint": args.checkpoint}
     print(result.markdown(config.method))
+    print("| column | middle gap m | trials | touched that column |\n|---|---|---|---|")
+    for r in by_gap:
+        low, high = r["gap_m"]
+        shown = f"{low:g}-{high:g}" if high is not None else f">= {low:g}"
+        print(f"| {r['column']} | {shown} | {r['trials']} | {r['touched']} |")
     print(json.dumps(row))
     if args.json:
         Path(args.json).write_text(json.dumps(row, indent=1))

@@ -44,6 +44,36 @@ def test_gap_response_is_one_through_the_centres_and_zero_down_the_centre_line()
         gap(SimpleNamespace(obstacle_layout=None, payload_paths=torch.zeros(1, 2, 2)))
 
 
+def test_contacts_by_gap_counts_a_contact_on_the_column_of_its_tree():
+    by_gap = _load("forest_gap_response").contacts_by_gap
+    # two trials, two columns; trial 0's first column has a 0.2 m middle gap, trial 1's 1.4 m
+    layout = torch.tensor(
+        [
+            [[1.0, -0.3], [1.0, 0.3], [3.0, -0.6], [3.0, 0.6]],
+            [[1.0, -0.9], [1.0, 0.9], [3.0, -0.6], [3.0, 0.6]],
+        ]
+    )
+    labels = ("wall0", "wall1", "tree0", "tree1", "tree2", "tree3")
+    # trial 0 touches tree1 (column 0) twice and a wall; trial 1 touches tree2 (column 1)
+    atlas = SimpleNamespace(
+        trial=torch.tensor([0, 0, 0, 1]),
+        obstacle=torch.tensor([3, 3, 0, 4]),
+        obstacle_labels=labels,
+    )
+    result = SimpleNamespace(
+        obstacle_layout=layout,
+        contacts=atlas,
+        scene_spec=SimpleNamespace(extras={"tree_radius": 0.2}),
+    )
+    rows = {(r["column"], r["gap_m"]): (r["trials"], r["touched"]) for r in by_gap(result)}
+    assert rows[(0, (0.0, 0.6))] == (1, 1)  # the narrow gap, touched once per trial
+    assert rows[(0, (1.2, None))] == (1, 0)
+    assert rows[(1, (0.6, 0.9))] == (2, 1)  # 1.2 - 0.4 = 0.8 m in both trials, trial 1 touched
+    assert sum(t for t, _ in rows.values()) == 2 * 2  # every trial in one bin per column
+    with pytest.raises(ValueError, match="contacts=True"):
+        by_gap(SimpleNamespace(obstacle_layout=layout, contacts=None, scene_spec=None))
+
+
 def test_range_finder_benchmark_runs_and_mujoco_reads_what_torch_casts():
     bench = _load("range_finders")
     from torchrl_collab.envs import TransportEnv
