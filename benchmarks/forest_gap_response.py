@@ -13,6 +13,8 @@ It also splits the contacts by column and by the free width of that column's mid
 (between the two trees' surfaces): per bin, how many trials had that layout and in how
 many of them the team touched one of that column's trees (``by_gap``). A policy that
 only ever threads the middle gap collides where that gap is narrower than the team.
+And it splits the collided trials by the rod's heading at the start (``by_start_heading``:
+side by side, diagonal, in line).
 
 Usage::
 
@@ -116,6 +118,37 @@ def contacts_by_gap(result, edges: tuple[float, ...] = GAP_EDGES) -> list[dict]:
     return rows
 
 
+def collisions_by_start_heading(result, edges: tuple[float, ...] = (0.0, 0.33, 0.66, 1.0)):
+    """Trials and collided trials per bin of ``|cos|`` of the rod's start heading (robot 0
+    to robot 1): near 0 the team starts side by side, near 1 in line along the strip.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> robots = torch.tensor([[[[0.0, 0.0], [0.0, 1.2]]], [[[0.0, 0.0], [1.2, 0.0]]]])
+        >>> result = SimpleNamespace(robot_paths=robots,
+        ...                          outcomes=lambda: {"collided": [True, False]})
+        >>> [(r["trials"], r["collided"]) for r in collisions_by_start_heading(result)]
+        [(1, 1), (0, 0), (1, 0)]
+    """
+    start = result.robot_paths[:, 0]  # [T, n, 2]
+    rod = start[:, 1] - start[:, 0]
+    along = (rod[:, 0] / rod.norm(dim=-1)).abs()
+    collided = torch.tensor(result.outcomes()["collided"], dtype=torch.bool)
+    rows = []
+    for k, (low, high) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
+        last = k == len(edges) - 2  # the last bin holds its upper edge (|cos| = 1)
+        inside = (along >= low) & ((along <= high) if last else (along < high))
+        rows.append(
+            {
+                "abs_cos_heading": (low, high),
+                "trials": int(inside.sum()),
+                "collided": int((collided & inside).sum()),
+            }
+        )
+    return rows
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True)
@@ -144,13 +177,24 @@ def main(argv=None) -> dict:
         contacts=True,
     )
     by_gap = contacts_by_gap(result)
-    row = {**result.row(), **gap_response(result), "by_gap": by_gap, "checkpoint": args.checkpoint}
+    by_heading = collisions_by_start_heading(result)
+    row = {
+        **result.row(),
+        **gap_response(result),
+        "by_gap": by_gap,
+        "by_start_heading": by_heading,
+        "checkpoint": args.checkpoint,
+    }
     print(result.markdown(config.method))
     print("| column | middle gap m | trials | touched that column |\n|---|---|---|---|")
     for r in by_gap:
         low, high = r["gap_m"]
         shown = f"{low:g}-{high:g}" if high is not None else f">= {low:g}"
         print(f"| {r['column']} | {shown} | {r['trials']} | {r['touched']} |")
+    print("| abs cos of the start heading | trials | collided |\n|---|---|---|")
+    for r in by_heading:
+        low, high = r["abs_cos_heading"]
+        print(f"| {low:g}-{high:g} | {r['trials']} | {r['collided']} |")
     print(json.dumps(row))
     if args.json:
         Path(args.json).write_text(json.dumps(row, indent=1))

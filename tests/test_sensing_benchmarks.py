@@ -95,3 +95,15 @@ def test_range_finder_benchmark_runs_and_mujoco_reads_what_torch_casts():
     torch.testing.assert_close(readings, td["agents", "ranges"][0].flatten(), atol=1e-4, rtol=0)
     row = bench.measure("forest", envs=2, rays=6, rounds=1, steps=1, threads=1)
     assert row["rays_per_robot"] == 6 and row["torch_ray_ms"] > 0
+
+
+def test_collisions_by_start_heading_bins_the_rods_angle_to_the_strip():
+    by_heading = _load("forest_gap_response").collisions_by_start_heading
+    angles = torch.tensor([90.0, 80.0, 55.0, 0.0, 180.0, 10.0]).deg2rad()
+    rod = 1.2 * torch.stack([angles.cos(), angles.sin()], -1)
+    robots = torch.stack([torch.zeros_like(rod), rod], 1)[:, None]  # [T, 1 step, 2, 2]
+    collided = [True, False, True, False, True, True]
+    result = SimpleNamespace(robot_paths=robots, outcomes=lambda: {"collided": collided})
+    rows = [(r["trials"], r["collided"]) for r in by_heading(result)]
+    # side by side (|cos| < 0.33): 90 and 80 degrees; diagonal: 55; in line: 0, 180, 10
+    assert rows == [(2, 1), (1, 1), (3, 2)]
