@@ -613,6 +613,17 @@ def test_scene_defaults_table_holds_valid_fields_for_every_scene():
         scene_defaults("gate", set(), {"gate": {"frames": 1}})
 
 
+def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
+    forest = parse_config(["--scene", "forest"], description="", defaults=TrainConfig())
+    assert forest.range_rays == 24 and forest.entropy_coeff == 0.0
+    assert forest.scene_defaults == {"range_rays": 24, "entropy_coeff": 0.0}
+    bonus = ["--scene", "forest", "--entropy-coeff", "0.01"]
+    explicit = parse_config(bonus, description="", defaults=TrainConfig())
+    assert explicit.entropy_coeff == 0.01 and explicit.scene_defaults == {"range_rays": 24}
+    gate = parse_config(["--scene", "gate"], description="", defaults=TrainConfig())
+    assert gate.entropy_coeff == TrainConfig().entropy_coeff == 0.01
+
+
 def test_resume_takes_only_execution_settings_from_the_command_line(tmp_path):
     TrainConfig(num_threads=1, total_frames=600, seed=3).save(tmp_path / "config.json")
     resumed = parse_config(

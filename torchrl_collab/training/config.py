@@ -44,10 +44,13 @@ TEAM_NAMES = tuple(TEAMS)
 #: entries come from training runs (README, *Beyond the gate*). The forest's 24 range
 #: finders are its scene's default too; the entry writes the number into the run's
 #: config, so that a later change of the scene's default cannot change what a saved run
-#: observed.
+#: observed. The forest trains without the entropy bonus: with it (0.01) the policy's
+#: entropy rose all run (2.17 to 3.5 nats, seed 0) and the training episodes collided far
+#: more often than the evaluation; without it the entropy falls (to 0.6) and the
+#: evaluation's collisions fell from 20 % to 13 % at the same 8.1M frames.
 SCENE_DEFAULTS: dict[str, dict[str, object]] = {
     **{scene: {} for scene in SCENE_NAMES},
-    "forest": {"range_rays": 24},
+    "forest": {"range_rays": 24, "entropy_coeff": 0.0},
 }
 
 
@@ -141,7 +144,7 @@ class TrainConfig:
         default=-1,
         metadata={
             "help": "range finders per robot, appended to each robot's observation "
-            "(-1: the scene's default, 8 in the forest and none elsewhere)"
+            "(-1: the scene's default, 24 in the forest and none elsewhere)"
         },
     )
     randomise_scene: bool = field(
