@@ -218,7 +218,10 @@ class TrainConfig:
     epochs: int = 5
     minibatches: int = 4
     clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.01
+    entropy_coeff: float = field(
+        default=0.01,
+        metadata={"help": "weight of the entropy bonus (the forest: 0, from SCENE_DEFAULTS)"},
+    )
     gamma: float = 0.99
     gae_lambda: float = 0.95
     max_grad_norm: float = 10.0
