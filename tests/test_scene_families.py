@@ -251,3 +251,43 @@ def test_range_tuples_survive_json(tmp_path):
         ).gate_offset_range[0],
         -0.5,
     )
+
+
+def _middle_gaps(layout, radius=0.2):
+    """Free width of each column's middle gap, [n, columns], from a forest layout [n, 6, 2]."""
+    return layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * radius
+
+
+def test_forest_narrow_fraction_draws_that_share_of_narrow_middle_gaps():
+    from torchrl_collab.envs.scenes import NARROW_GAP, forest
+
+    plain_layout = forest().sample_layout(4000, torch.Generator().manual_seed(0))
+    plain = _middle_gaps(plain_layout)
+    half = forest(narrow_fraction=0.5).sample_layout(4000, torch.Generator().manual_seed(0))
+    gaps = _middle_gaps(half)
+    # plain: P(|lower| + |upper| < 1.0) for two U(0.3, 1.2) = 0.4^2 / (2 * 0.9^2) = 0.099
+    assert (plain < NARROW_GAP).double().mean().item() == pytest.approx(0.099, abs=0.01)
+    # half: 0.5 + 0.5 * 0.099
+    assert (gaps < NARROW_GAP).double().mean().item() == pytest.approx(0.549, abs=0.015)
+    # every tree stays in its band (|y| in [0.3, 1.2]) and on its side of the centre line
+    y = half[..., 1]
+    assert _within(y[:, 0::2], -1.2, -0.3) and _within(y[:, 1::2], 0.3, 1.2)
+    # the narrow gaps span (0.2, 0.6) and sit off the centre line as often as on it
+    narrow = gaps < NARROW_GAP
+    assert gaps[narrow].min() < 0.22 and gaps[narrow].max() > 0.58
+    centre = (y[:, 0::2] + y[:, 1::2])[narrow] / 2
+    assert centre.abs().max() > 0.15 and abs(centre.mean().item()) < 0.01
+    # reproducible under a seed; the x jitter is the plain forest's
+    again = forest(narrow_fraction=0.5).sample_layout(4000, torch.Generator().manual_seed(0))
+    assert torch.equal(half, again) and torch.equal(half[..., 0], plain_layout[..., 0])
+
+
+def test_forest_narrow_fraction_is_training_only_and_checked():
+    config = TrainConfig(scene="forest", forest_narrow_fraction=0.3, num_envs=2, num_threads=1)
+    assert build_env(config).base_env.scene.extras["narrow_fraction"] == 0.3
+    with pytest.raises(
+        ValueError, match="--forest-narrow-fraction must be in \\[0, 1\\], got -0.1"
+    ):
+        TrainConfig(scene="forest", forest_narrow_fraction=-0.1)
+    with pytest.raises(ValueError, match="--forest-narrow-fraction draws the forest's trees"):
+        TrainConfig(scene="gate", forest_narrow_fraction=0.3)

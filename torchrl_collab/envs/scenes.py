@@ -577,6 +577,10 @@ def corridor_family(
     )
 
 
+#: Free width (m) of a forest column's middle gap under which the team should take a side gap.
+NARROW_GAP = 0.6
+
+
 def forest(
     length: float = 7.2,
     width: float = 3.3,
@@ -584,6 +588,7 @@ def forest(
     columns: int = 3,
     tree_radius: float = 0.2,
     range_rays: int = 24,
+    narrow_fraction: float = 0.0,
 ) -> TransportScene:
     """A ``length`` x ``width`` strip with sparse trees, redrawn at every reset.
 
@@ -597,11 +602,33 @@ def forest(
     within about 1.5 m meets a ray. With 8 (45 degrees apart) a tree 1 m away can
     fall between two rays, and the policies trained on them drove down the centre
     line whatever the layout (README, *Beyond the gate*).
+
+    ``narrow_fraction`` (in [0, 1], for training) redraws that fraction of the
+    columns with a *narrow middle gap*: the two trees' distances ``a`` and ``s - a``
+    from the centre line (each at least ``y_lo = r + 0.1``) add up to
+    ``s ~ U(2 y_lo, NARROW_GAP + 2 r)``, with ``a ~ U(y_lo, s - y_lo)`` (both within
+    the trees' band), so the
+    middle gap's free width ``s - 2 r`` is under ``NARROW_GAP`` (0.6 m, about twice
+    the team's width) and a side gap is the way through. With 0 (the default, and
+    every evaluation) about 1 column in 10 is drawn so, and the policies trained on
+    that steered into the narrow middle gap (README, *Beyond the gate*).
+
+    Examples:
+        >>> layout = forest(narrow_fraction=1.0).sample_layout(500, torch.Generator().manual_seed(0))
+        >>> middle_gap = layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * 0.2  # [n, columns]
+        >>> bool((middle_gap < NARROW_GAP).all()), bool((middle_gap >= 0.2).all())
+        (True, True)
+        >>> forest(narrow_fraction=1.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: forest: narrow_fraction must be in [0, 1], got 1.5
     """
     if columns < 1:
         raise ValueError(f"forest: columns must be >= 1, got {columns}")
     if not 0 < tree_radius < width / 6:
         raise ValueError(f"forest: tree_radius must be in (0, width/6), got {tree_radius}")
+    if not 0.0 <= narrow_fraction <= 1.0:
+        raise ValueError(f"forest: narrow_fraction must be in [0, 1], got {narrow_fraction}")
     half_w = width / 2
     spacing = length / columns
     start_room, goal_room = 3.2, 2.5
@@ -614,6 +641,15 @@ def forest(
         x = column_x + (u[..., 0] - 0.5) * (spacing - 4 * tree_radius) * 0.5
         lower = -(y_lo + u[..., 1] * (y_hi - y_lo))
         upper = y_lo + u[..., 2] * (y_hi - y_lo)
+        if narrow_fraction > 0:  # |lower| + |upper| = s: a middle gap under NARROW_GAP
+            v = torch.rand(n, columns, 3, generator=generator, dtype=torch.float64)
+            s_hi = min(NARROW_GAP + 2 * tree_radius, 2 * y_hi)
+            s = 2 * y_lo + v[..., 1] * (s_hi - 2 * y_lo)
+            a_lo, a_hi = (s - y_hi).clamp(min=y_lo), (s - y_lo).clamp(max=y_hi)  # both in band
+            a = a_lo + v[..., 2] * (a_hi - a_lo)
+            junction = v[..., 0] < narrow_fraction
+            lower = torch.where(junction, -a, lower)
+            upper = torch.where(junction, s - a, upper)
         xs = torch.stack([x, x], -1)
         ys = torch.stack([lower, upper], -1)
         return torch.stack([xs, ys], -1).reshape(n, 2 * columns, 2)
@@ -632,7 +668,12 @@ def forest(
         movable=movable,
         sample_layout=sample_layout,
         range_rays=range_rays,
-        extras={"forest_length": length, "forest_width": width, "tree_radius": tree_radius},
+        extras={
+            "forest_length": length,
+            "forest_width": width,
+            "tree_radius": tree_radius,
+            "narrow_fraction": narrow_fraction,
+        },
     )
 
 

@@ -22,7 +22,7 @@ from torchrl_collab.allocation import (
 )
 from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
-from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, make_scene
+from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, forest, make_scene
 from torchrl_collab.envs.team import make_team
 from torchrl_collab.envs.transport import ROBOT_FEATURES
 from torchrl_collab.modules import make_agent_actors, make_critic
@@ -42,12 +42,17 @@ ALLOCATORS = {"safe_happo": "ei", "uca": "uniform", "macpo": "ei"}
 
 def build_scene(config: TrainConfig) -> TransportScene:
     """``config.scene``, or with ``randomise_scene`` its family (:data:`SCENE_FAMILIES`)
-    drawing the config's ranges.
+    drawing the config's ranges; the forest with ``forest_narrow_fraction`` of its
+    columns drawn with a narrow middle gap.
 
     Examples:
         >>> build_scene(TrainConfig(scene="gate", randomise_scene=True)).name
         'gate_family'
+        >>> build_scene(TrainConfig(scene="forest", forest_narrow_fraction=0.5)).extras["narrow_fraction"]
+        0.5
     """
+    if config.scene == "forest":  # its own family: it redraws its trees in any case
+        return forest(narrow_fraction=config.forest_narrow_fraction)
     if config.randomise_scene:
         return SCENE_FAMILIES[config.scene](**config.scene_family_kwargs())
     return make_scene(config.scene)

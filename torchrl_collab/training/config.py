@@ -172,6 +172,14 @@ class TrainConfig:
         default=(90.0, 150.0),
         metadata={"help": "corridor family: corner angle range, degrees, within [60, 180)"},
     )
+    forest_narrow_fraction: float = field(
+        default=0.0,
+        metadata={
+            "help": "forest: fraction of the training layouts' tree columns drawn with a middle "
+            "gap under 0.6 m, so that the team learns to take a side gap (in [0, 1]; the "
+            "evaluation always draws the plain forest)"
+        },
+    )
     scene_defaults: dict = field(
         default_factory=dict,
         metadata={"cli": False, "help": "the entries of SCENE_DEFAULTS that parse_config applied"},
@@ -292,7 +300,7 @@ class TrainConfig:
                 f"--lagrangian-max must be > --lagrangian-init "
                 f"({self.lagrangian_init}), got {self.lagrangian_max}"
             )
-        for name in ("gamma", "gae_lambda"):
+        for name in ("gamma", "gae_lambda", "forest_narrow_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
         self._validate_fixed_shares()
@@ -316,6 +324,10 @@ class TrainConfig:
         if self.range_rays < -1:
             raise ValueError(
                 f"--range-rays must be -1 (the scene's default) or >= 0, got {self.range_rays}"
+            )
+        if self.forest_narrow_fraction and self.scene != "forest":
+            raise ValueError(
+                f"--forest-narrow-fraction draws the forest's trees; --scene is {self.scene!r}"
             )
         self.scene_family_kwargs()  # ranges that cannot be built raise here
         self._validate_collector()
