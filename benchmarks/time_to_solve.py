@@ -61,7 +61,7 @@ def time_one(seed: int, extra: list[str], run_root: Path, recipe: Path = RECIPE)
         "seed": seed,
         "wall_clock_s": round(printed_at - start, 1),
         "solved": solved(summary),
-        "command": " ".join(["python", "recipes/gate_safe_happo.py", *cmd[3:]]),
+        "command": " ".join(["python", "recipes/gate_safe_happo.py", *cmd[2:]]),
         **summary,
     }
 

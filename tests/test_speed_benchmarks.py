@@ -1,0 +1,47 @@
+"""benchmarks/time_to_solve.py: what it times and what it records, on a stand-in recipe."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+STAND_IN = """
+import argparse, json, pathlib, time
+parser = argparse.ArgumentParser()
+parser.add_argument("--seed", type=int)
+parser.add_argument("--run-dir")
+parser.add_argument("--no-progress", action="store_true")
+parser.add_argument("--total-frames", type=int)
+args = parser.parse_args()
+time.sleep(0.2)
+run = pathlib.Path(args.run_dir)
+run.mkdir(parents=True)
+row = {"collision_rate": 0.0, "arrival_rate": 96.0 + args.seed, "straightness": 0.95,
+       "time_s": 4.5, "frames": args.total_frames}
+(run / "summary.json").write_text(json.dumps(row))
+print("| method | collision % |", flush=True)
+time.sleep(2.0)  # after the row: not counted
+"""
+
+
+def test_time_to_solve_times_the_printed_row_and_records_the_command(tmp_path):
+    tts = _load("time_to_solve")
+    recipe = tmp_path / "recipe.py"
+    recipe.write_text(STAND_IN)
+    row = tts.time_one(3, ["--total-frames", "7"], tmp_path / "runs", recipe=recipe)
+    assert 0.2 <= row["wall_clock_s"] < 2.0  # to the row, not to the process's exit
+    assert row["command"].startswith("python recipes/gate_safe_happo.py --seed 3 --run-dir ")
+    assert row["command"].endswith("--no-progress --total-frames 7")
+    assert row["frames"] == 7 and row["arrival_rate"] == 99.0 and row["solved"]
+    assert not tts.solved({**row, "collision_rate": 1.0})
+    assert not tts.solved({**row, "straightness": 0.85})
+    assert json.loads(json.dumps(row)) == row  # a JSON row
