@@ -38,6 +38,12 @@ def load_example():
 
 
 @pytest.fixture(scope="session")
+def load_benchmark():
+    """``load_benchmark("split_sweep")``: the module of ``benchmarks/split_sweep.py``."""
+    return lambda name: _load_script(ROOT / "benchmarks" / f"{name}.py", f"benchmark_{name}")
+
+
+@pytest.fixture(scope="session")
 def read_json():
     """``read_json(path)``: the JSON content of a file that must exist."""
 

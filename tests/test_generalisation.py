@@ -1,25 +1,12 @@
 """Held-out scene variants (torchrl_collab.generalisation) and benchmarks/generalisation.py."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
 from torchrl_collab.generalisation import HELD_OUT, SceneVariant, training_coverage
 from torchrl_collab.training import TrainConfig
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location(
-        "generalisation", ROOT / "benchmarks/generalisation.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_every_variant_builds_with_the_dimensions_it_names():
@@ -70,13 +57,15 @@ def test_a_variant_of_an_unknown_scene_lists_the_valid_ones():
         SceneVariant("x", "gate", {"width": 0.2}).build()
 
 
-def test_benchmark_evaluates_a_family_checkpoint_on_every_variant(tmp_path, capsys, load_recipe):
+def test_benchmark_evaluates_a_family_checkpoint_on_every_variant(
+    tmp_path, capsys, load_recipe, load_benchmark
+):
     run = tmp_path / "run"
     tiny = "--num-envs 4 --rollout-steps 25 --total-frames 100 --eval-trials 1 --no-progress"
     tiny += " --hidden 16 16 --epochs 1 --minibatches 1 --randomise-scene --range-rays 8"
     load_recipe("gate_happo").main(tiny.split() + ["--run-dir", str(run)])
     out = tmp_path / "table.json"
-    bench = _benchmark()
+    bench = load_benchmark("generalisation")
     rows = bench.main(
         ["--checkpoint", str(run / "checkpoint.pt"), "--trials", "2", "--json", str(out)]
     )

@@ -7,7 +7,6 @@ gymnasium-robotics is absent; it is in the ``test`` extra, so CI runs them.
 
 import importlib.util
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +20,6 @@ from torchrl_collab.envs.mamujoco import (
     make_mamujoco_env,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
 HAS_MAMUJOCO = importlib.util.find_spec("gymnasium_robotics") is not None
 needs_mamujoco = pytest.mark.skipif(
     not HAS_MAMUJOCO, reason=f"needs the mamujoco extra: {MAMUJOCO_INSTALL}"
@@ -29,13 +27,8 @@ needs_mamujoco = pytest.mark.skipif(
 
 
 @pytest.fixture(scope="module")
-def benchmark():
-    spec = importlib.util.spec_from_file_location(
-        "mamujoco_harl", ROOT / "benchmarks" / "mamujoco_harl.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def benchmark(load_benchmark):
+    return load_benchmark("mamujoco_harl")
 
 
 def test_unknown_scenario_or_partition_lists_the_valid_ones():

@@ -1,20 +1,9 @@
 """benchmarks/forest_gap_response.py and benchmarks/range_finders.py: their formulas, tiny runs."""
 
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _forest_result(gap_centres, crossing_y):
@@ -30,8 +19,8 @@ def _forest_result(gap_centres, crossing_y):
     return SimpleNamespace(obstacle_layout=layout, payload_paths=paths)
 
 
-def test_gap_response_is_one_through_the_centres_and_zero_down_the_centre_line():
-    gap = _load("forest_gap_response").gap_response
+def test_gap_response_is_one_through_the_centres_and_zero_down_the_centre_line(load_benchmark):
+    gap = load_benchmark("forest_gap_response").gap_response
     centres = [-0.4, -0.1, 0.2, 0.5]
     through = gap(_forest_result(centres, centres))
     assert through["slope"] == pytest.approx(1.0) and through["correlation"] == pytest.approx(1.0)
@@ -44,8 +33,8 @@ def test_gap_response_is_one_through_the_centres_and_zero_down_the_centre_line()
         gap(SimpleNamespace(obstacle_layout=None, payload_paths=torch.zeros(1, 2, 2)))
 
 
-def test_contacts_by_gap_counts_a_contact_on_the_column_of_its_tree():
-    by_gap = _load("forest_gap_response").contacts_by_gap
+def test_contacts_by_gap_counts_a_contact_on_the_column_of_its_tree(load_benchmark):
+    by_gap = load_benchmark("forest_gap_response").contacts_by_gap
     # two trials, two columns; trial 0's first column has a 0.2 m middle gap, trial 1's 1.4 m
     layout = torch.tensor(
         [
@@ -74,8 +63,8 @@ def test_contacts_by_gap_counts_a_contact_on_the_column_of_its_tree():
         by_gap(SimpleNamespace(obstacle_layout=layout, contacts=None, scene_spec=None))
 
 
-def test_range_finder_benchmark_runs_and_mujoco_reads_what_torch_casts():
-    bench = _load("range_finders")
+def test_range_finder_benchmark_runs_and_mujoco_reads_what_torch_casts(load_benchmark):
+    bench = load_benchmark("range_finders")
     from torchrl_collab.envs import TransportEnv
 
     env = TransportEnv("forest", num_envs=2, seed=0, range_rays=6, num_threads=1)
@@ -97,8 +86,8 @@ def test_range_finder_benchmark_runs_and_mujoco_reads_what_torch_casts():
     assert row["rays_per_robot"] == 6 and row["torch_ray_ms"] > 0
 
 
-def test_collisions_by_start_heading_bins_the_rods_angle_to_the_strip():
-    by_heading = _load("forest_gap_response").collisions_by_start_heading
+def test_collisions_by_start_heading_bins_the_rods_angle_to_the_strip(load_benchmark):
+    by_heading = load_benchmark("forest_gap_response").collisions_by_start_heading
     angles = torch.tensor([90.0, 80.0, 55.0, 0.0, 180.0, 10.0]).deg2rad()
     rod = 1.2 * torch.stack([angles.cos(), angles.sin()], -1)
     robots = torch.stack([torch.zeros_like(rod), rod], 1)[:, None]  # [T, 1 step, 2, 2]

@@ -1,18 +1,6 @@
 """benchmarks/time_to_solve.py: what it times and what it records, on a stand-in recipe."""
 
-import importlib.util
 import json
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 STAND_IN = """
 import argparse, json, pathlib, time
@@ -33,8 +21,8 @@ time.sleep(2.0)  # after the row: not counted
 """
 
 
-def test_time_to_solve_times_the_printed_row_and_records_the_command(tmp_path):
-    tts = _load("time_to_solve")
+def test_time_to_solve_times_the_printed_row_and_records_the_command(tmp_path, load_benchmark):
+    tts = load_benchmark("time_to_solve")
     recipe = tmp_path / "recipe.py"
     recipe.write_text(STAND_IN)
     row = tts.time_one(3, ["--total-frames", "7"], tmp_path / "runs", recipe=recipe)

@@ -1,15 +1,12 @@
 """benchmarks/split_sweep.py: fixed splits, UCA and EI over seeds, resumable, with a figure."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
 from torchrl_collab import comparison
 from torchrl_collab.training import TrainConfig
 
-ROOT = Path(__file__).resolve().parents[1]
 # 2 envs x 100 steps x 2 iterations: the episodes end at the 200-step limit in the second
 # iteration, so F (the allocator's objective) is logged once
 TINY = [
@@ -38,13 +35,8 @@ TINY = [
 
 
 @pytest.fixture(scope="module")
-def sweep():
-    spec = importlib.util.spec_from_file_location(
-        "split_sweep", ROOT / "benchmarks" / "split_sweep.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def sweep(load_benchmark):
+    return load_benchmark("split_sweep")
 
 
 def test_arms_and_their_configs(sweep):
