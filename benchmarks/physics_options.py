@@ -9,6 +9,9 @@ stepped beside copies that differ in one choice the env makes:
 - ``tolerance-1e-5``: the solver's tolerance 1e-5 instead of 1e-8;
 - ``floor-all`` (legged team only): the floor touching every team geom, not only the
   feet (the legged team's floor affinity before the fix that made it match its docs).
+- ``world-body-obstacles``: every obstacle a geom of the world body, as the scenes built
+  them before each got a static body of its own (the broad phase then keeps every
+  obstacle whenever one is near a team body); the same geoms, sizes and per-env layout.
 
 Each variant steps its own ``MjData``, on one thread, from the same start states: the
 team after each of the first ``--states`` control steps of an episode in which it walks
@@ -32,10 +35,40 @@ import json
 TIMERS = ("STEP", "POS_COLLISION", "COL_NARROW", "CONSTRAINT")
 
 
-def variants(model, robot: str) -> dict:
+def world_body_obstacles(base, model):
+    """``model`` compiled with every obstacle geom moved into the world body (same layout)."""
+    import mujoco
+
+    root = copy.deepcopy(base.mjcf_model)
+    parent = root.find("body", "obstacles")
+    for body in list(parent.body):
+        for geom in list(body.geom):
+            attributes = geom.get_attributes()
+            geom.remove()
+            root.worldbody.add("geom", **attributes)
+    parent.remove()
+    for sensor in root.sensor.contact:  # the legged team's sensors matched that subtree
+        if sensor.subtree2 is not None:
+            sensor.subtree2, sensor.body2 = None, "world"
+    flat = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
+    for g in range(model.ngeom):  # the per-env layout (e.g. the forest's trees) of ``model``
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)
+        h = flat.geom(name).id
+        flat.geom_pos[h], flat.geom_quat[h], flat.geom_size[h] = (
+            model.geom_pos[g] + model.body_pos[model.geom_bodyid[g]],
+            model.geom_quat[g],
+            model.geom_size[g],
+        )
+        flat.geom_rbound[h], flat.geom_aabb[h] = model.geom_rbound[g], model.geom_aabb[g]
+    return flat
+
+
+def variants(model, robot: str, base=None) -> dict:
     import mujoco
 
     out = {"shipped": model}
+    if base is not None:
+        out["world-body-obstacles"] = world_body_obstacles(base, model)
     no_midphase = copy.deepcopy(model)
     no_midphase.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
     out["no-midphase"] = no_midphase
@@ -79,7 +112,7 @@ def measure(scene: str, robot: str, rounds: int, steps: int, states: int) -> lis
 
     runs = {}
     # the per-env model of simulation 0 (its own obstacle layout, e.g. the forest's trees)
-    for name, model in variants(base.batch.get_model(0), robot).items():
+    for name, model in variants(base.batch.get_model(0), robot, base).items():
         runs[name] = (model, mujoco.MjData(model), {t: float("inf") for t in TIMERS})
 
     def step_from_every_start(model, data) -> dict:

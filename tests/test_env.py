@@ -335,3 +335,45 @@ def test_collector_runs_the_env():
     batches = list(collector)
     collector.shutdown()
     assert len(batches) == 2 and batches[0].batch_size == torch.Size([4, 10])
+
+
+def _obstacle_geoms(model):
+    from torchrl_collab.envs.team import OBSTACLE_BIT
+
+    return [g for g in range(model.ngeom) if model.geom_contype[g] == OBSTACLE_BIT]
+
+
+def _geom_xy(model):
+    import mujoco
+
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return data.geom_xpos[_obstacle_geoms(model), :2].copy()
+
+
+@pytest.mark.parametrize("robot", ["planar", "go2"])
+def test_each_obstacle_is_a_static_body_of_its_own_where_the_layout_puts_it(robot):
+    from torchrl_collab.envs.team import OBSTACLES_BODY
+
+    env = TransportEnv("forest", num_envs=2, seed=0, num_threads=1, robot=robot)
+    env.reset()
+    m = env.mj_model
+    bodies = m.geom_bodyid[_obstacle_geoms(m)]
+    assert len(set(bodies.tolist())) == len(bodies) == 4 + 6  # the room's walls, 6 trees
+    assert (m.body_parentid[bodies] == m.body(OBSTACLES_BODY).id).all()
+    assert (m.body_weldid[bodies] == 0).all()  # static: welded to the world
+    # each env's drawn trees are where MuJoCo simulates them, in world coordinates
+    for e in range(2):
+        trees = torch.from_numpy(_geom_xy(env.batch.get_model(e))[4:])
+        assert torch.allclose(trees, env.obstacle_layout[e].to(trees.dtype), atol=1e-6)
+
+
+def test_physics_options_world_body_variant_keeps_every_obstacle_in_place(load_benchmark):
+    bench = load_benchmark("physics_options")
+    env = TransportEnv("forest", num_envs=1, seed=3, num_threads=1, robot="go2")
+    env.reset()
+    model = env.batch.get_model(0)
+    flat = bench.world_body_obstacles(env, model)
+    assert (flat.geom_bodyid[_obstacle_geoms(flat)] == 0).all()  # all in the world body
+    assert np.allclose(_geom_xy(flat), _geom_xy(model), atol=1e-9)
+    assert flat.nq == model.nq and flat.nu == model.nu  # the same states step in both

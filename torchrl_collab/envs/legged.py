@@ -28,7 +28,13 @@ import math
 import torch
 
 from torchrl_collab.envs.go2 import GO2, Go2Spec, add_go2, joint_names, leg_ik
-from torchrl_collab.envs.team import OBSTACLE_BIT, TEAM_BIT, TeamSpec, add_payload_geometry
+from torchrl_collab.envs.team import (
+    OBSTACLE_BIT,
+    OBSTACLES_BODY,
+    TEAM_BIT,
+    TeamSpec,
+    add_payload_geometry,
+)
 
 FLOOR_BIT = 4
 #: Walking height of the trunk centre, m (the gait's nominal stance height).
@@ -127,8 +133,8 @@ class LeggedTeamModel:
     name = "go2"
     gravity = True
     default_timestep = 0.005
-    #: contact sensors match only contacts with the world body's geoms (the obstacles)
-    obstacle_body = "world"
+    #: contact sensors match only contacts with the obstacles, not the floor's
+    obstacle_body = OBSTACLES_BODY
 
     def __init__(self, team: TeamSpec, spec: Go2Spec = GO2):
         self.team, self.spec = team, spec

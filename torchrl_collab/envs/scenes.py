@@ -47,7 +47,13 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torchrl_collab.envs.team import OBSTACLE_BIT, OBSTACLE_HEIGHT, TEAM_BIT, RobotSpec
+from torchrl_collab.envs.team import (
+    OBSTACLE_BIT,
+    OBSTACLE_HEIGHT,
+    OBSTACLES_BODY,
+    TEAM_BIT,
+    RobotSpec,
+)
 
 WALL_THICKNESS = 0.1
 #: A gate must be wider than one robot (the default Go2-sized base: 0.31 m).
@@ -157,17 +163,25 @@ class TransportScene:
         return tuple(static + movable)
 
     def add_to(self, root) -> list[str]:
-        """Add the obstacles to a PyMJCF root; returns the movable geoms' names."""
+        """Add the obstacles to a PyMJCF root; returns the movable geoms' names.
+
+        Each obstacle is the one geom of its own static body, all of them under the body
+        :data:`OBSTACLES_BODY` (at the origin, so a geom's ``pos`` is its world position and
+        a drawn layout writes world positions). One body per obstacle lets MuJoCo's broad
+        phase drop the obstacles far from a team body; in the world body all of them went
+        on to the narrow phase whenever any was near (the room's walls are 6-9 m long).
+        """
+        parent = root.worldbody.add("body", name=OBSTACLES_BODY)
         for k, obstacle in enumerate(self.obstacles):
-            _add_obstacle(root, f"obstacle{k}", obstacle)
+            _add_obstacle(parent, f"obstacle{k}", obstacle)
         names = []
         for k, obstacle in enumerate(self.movable):
             names.append(f"movable{k}")
-            _add_obstacle(root, names[-1], obstacle)
+            _add_obstacle(parent, names[-1], obstacle)
         return names
 
 
-def _add_obstacle(root, name: str, obstacle: Obstacle) -> None:
+def _add_obstacle(parent, name: str, obstacle: Obstacle) -> None:
     half_height = OBSTACLE_HEIGHT / 2
     common = dict(
         name=name,
@@ -177,10 +191,11 @@ def _add_obstacle(root, name: str, obstacle: Obstacle) -> None:
         conaffinity=TEAM_BIT,
         rgba=[0.55, 0.35, 0.25, 1],
     )
+    body = parent.add("body", name=f"{name}_body")
     if obstacle.kind == "box":
-        root.worldbody.add("geom", type="box", size=[*obstacle.size, half_height], **common)
+        body.add("geom", type="box", size=[*obstacle.size, half_height], **common)
     else:
-        root.worldbody.add("geom", type="cylinder", size=[obstacle.size[0], half_height], **common)
+        body.add("geom", type="cylinder", size=[obstacle.size[0], half_height], **common)
 
 
 def wall(

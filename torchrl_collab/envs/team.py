@@ -26,6 +26,8 @@ from torchrl_collab.envs._mjcf import mjcf
 # reverse, so team parts collide with obstacles and with nothing else.
 TEAM_BIT = 1
 OBSTACLE_BIT = 2
+#: The body under which the scenes put every obstacle, each in a static body of its own.
+OBSTACLES_BODY = "obstacles"
 
 ROBOT_HEIGHT = 0.2
 PAYLOAD_HEIGHT = 0.4
@@ -326,8 +328,9 @@ def add_collision_sensors(
     """Contact sensors (count of contacts inside each collision-point site); returns their names.
 
     The robots' points come first (robot-major, 4 each), then the payload's. With
-    ``obstacle_body``, a sensor only matches contacts with that body's geoms (the
-    legged team's feet touch a floor that must not count).
+    ``obstacle_body``, a sensor only matches contacts with the geoms of that body's
+    subtree (:data:`OBSTACLES_BODY`, where the scenes put every obstacle: the legged
+    team's feet touch a floor that must not count).
     """
     names = []
     for i in range(team.n_robots):
@@ -335,7 +338,7 @@ def add_collision_sensors(
             names.append(f"robot{i}_point{q}")
     names.extend(f"payload_point{k}" for k in range(len(_payload_segments(team.anchors()))))
     for name in names:
-        match = {} if obstacle_body is None else {"body2": obstacle_body}
+        match = {} if obstacle_body is None else {"subtree2": obstacle_body}
         root.sensor.add(
             "contact",
             name=f"{name}_contact",
@@ -366,7 +369,7 @@ def add_contact_position_sensors(
     """
     out = []
     for name in names:
-        match = {} if obstacle_body is None else {"body2": obstacle_body}
+        match = {} if obstacle_body is None else {"subtree2": obstacle_body}
         out.append(f"{name}_where")
         root.sensor.add(
             "contact", name=out[-1], site=name, data="pos", reduce="mindist", num=1, **match
