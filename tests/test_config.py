@@ -488,7 +488,16 @@ CHECKS = {
     "gate_depth_range": lambda b, v: _check_gate_range("depth", (0.6, 0.7)),
     "gate_offset_range": lambda b, v: _check_gate_range("offset", (0.1, 0.2)),
     "scene_defaults": lambda b, v: _check_scene_defaults(),
+    "forest_narrow_fraction": lambda b, v: _check_forest_narrow_fraction(),
 }
+
+
+def _check_forest_narrow_fraction():  # the Built runs use the corridor: build a forest run's env
+    from torchrl_collab.training import build_env
+
+    config = TrainConfig(scene="forest", forest_narrow_fraction=0.4, num_envs=2, num_threads=1)
+    scene = build_env(config).base_env.scene
+    return scene.name == "forest" and scene.extras["narrow_fraction"] == 0.4
 
 
 def _check_gate_range(name, value):  # the Built runs use the corridor: build a gate run's env
@@ -550,6 +559,7 @@ def test_every_field_has_a_check():
         "gate_depth_range",
         "gate_offset_range",
         "scene_defaults",
+        "forest_narrow_fraction",  # the forest only: checked on its own config
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
     }
