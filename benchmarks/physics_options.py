@@ -39,8 +39,10 @@ def world_body_obstacles(base, model):
     """``model`` compiled with every obstacle geom moved into the world body (same layout)."""
     import mujoco
 
+    from torchrl_collab.envs.team import OBSTACLES_BODY
+
     root = copy.deepcopy(base.mjcf_model)
-    parent = root.find("body", "obstacles")
+    parent = root.find("body", OBSTACLES_BODY)
     for body in list(parent.body):
         for geom in list(body.geom):
             attributes = geom.get_attributes()

@@ -622,9 +622,9 @@ def forest(
     columns with a *narrow middle gap*: the two trees' distances ``a`` and ``s - a``
     from the centre line (each at least ``y_lo = r + 0.1``) add up to
     ``s ~ U(2 y_lo, NARROW_GAP + 2 r)``, with ``a ~ U(y_lo, s - y_lo)`` (both within
-    the trees' band), so the
-    middle gap's free width ``s - 2 r`` is under ``NARROW_GAP`` (0.6 m, about twice
-    the team's width) and a side gap is the way through. With 0 (the default, and
+    the trees' band), so the middle gap's free width ``s - 2 r`` is under
+    ``NARROW_GAP`` (0.6 m, about twice the team's width) and a side gap is the way
+    through. With 0 (the default, and
     every evaluation) about 1 column in 10 is drawn so, and the policies trained on
     that steered into the narrow middle gap (README, *Beyond the gate*).
 
