@@ -7,8 +7,14 @@ stepped beside copies that differ in one choice the env makes:
   every body pair the broad phase keeps is tested geom by geom (bounding spheres first);
 - ``sparse-jacobian``: the constraint Jacobian sparse (MuJoCo picks dense under 60 dofs);
 - ``tolerance-1e-5``: the solver's tolerance 1e-5 instead of 1e-8;
+- ``implicitfast`` (legged team only): the integrator of the planar team (implicit in the
+  actuators' velocity gains) instead of the legged team's semi-implicit Euler;
 - ``floor-all`` (legged team only): the floor touching every team geom, not only the
   feet (the legged team's floor affinity before the fix that made it match its docs).
+- ``welded`` (legged team only): the team as built until December 2026, every trunk free
+  and the rod welded to the second platform (a closed loop, 6 more degrees of freedom and 6
+  constraint rows), from the same states mapped onto its joints (:func:`welded_team`);
+  ``welded-implicitfast`` the same integrated with implicitfast: the legged model of before;
 - ``world-body-obstacles``: every obstacle a geom of the world body, as the scenes built
   them before each got a static body of its own (the broad phase then keeps every
   obstacle whenever one is near a team body); the same geoms, sizes and per-env layout.
@@ -53,16 +59,114 @@ def world_body_obstacles(base, model):
         if sensor.subtree2 is not None:
             sensor.subtree2, sensor.body2 = None, "world"
     flat = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
-    for g in range(model.ngeom):  # the per-env layout (e.g. the forest's trees) of ``model``
-        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)
-        h = flat.geom(name).id
-        flat.geom_pos[h], flat.geom_quat[h], flat.geom_size[h] = (
-            model.geom_pos[g] + model.body_pos[model.geom_bodyid[g]],
-            model.geom_quat[g],
-            model.geom_size[g],
-        )
-        flat.geom_rbound[h], flat.geom_aabb[h] = model.geom_rbound[g], model.geom_aabb[g]
+    copy_obstacle_layout(model, flat)
     return flat
+
+
+def copy_obstacle_layout(model, other) -> None:
+    """Give ``other`` the per-env obstacle layout of ``model`` (e.g. the forest's drawn
+    trees): each obstacle geom's world pose, from the kinematics of ``model`` (obstacles
+    are static), written to the geom of the same name; only obstacle geoms move."""
+    import mujoco
+
+    from torchrl_collab.envs.team import OBSTACLES_BODY
+
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    obstacles = model.body(OBSTACLES_BODY).id
+    for g in range(model.ngeom):
+        if model.body_rootid[model.geom_bodyid[g]] != obstacles:
+            continue
+        h = other.geom(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)).id
+        parent = other.geom_bodyid[h]
+        if parent == 0:  # a geom of the world body: its world pose
+            other.geom_pos[h] = data.geom_xpos[g]
+            mujoco.mju_mat2Quat(other.geom_quat[h], data.geom_xmat[g])
+        else:  # a static body of its own under the obstacles body, as in ``model``
+            other.body_pos[parent] = model.body_pos[model.geom_bodyid[g]]
+            other.body_quat[parent] = model.body_quat[model.geom_bodyid[g]]
+            other.geom_pos[h], other.geom_quat[h] = model.geom_pos[g], model.geom_quat[g]
+        other.geom_size[h] = model.geom_size[g]
+        other.geom_rbound[h], other.geom_aabb[h] = model.geom_rbound[g], model.geom_aabb[g]
+
+
+def welded_team(base, model):
+    """The legged team as built until December 2026, on ``model``'s scene and layout:
+    every trunk free and the rod *welded* to the other robots' platforms (a closed loop),
+    where today's team is one tree. Returns the compiled model and a function that maps a
+    state ``(qpos, qvel, ctrl)`` of today's tree onto it (the same poses and velocities)."""
+    import mujoco
+    import numpy as np
+    import torch
+
+    from torchrl_collab.envs._mjcf import mjcf
+    from torchrl_collab.envs.legged import (
+        PLATFORM_OFFSET,
+        TRUNK_HEIGHT,
+        LeggedTeamModel,
+        add_trunk_sensors,
+        quat_rotate_inverse,
+    )
+    from torchrl_collab.envs.team import add_collision_sensors
+
+    class Welded(LeggedTeamModel):
+        def build(self, root, controller) -> None:
+            self.build_first_robot(root, controller)
+            for i, (ax, ay) in enumerate(self.team.anchors()[1:], start=1):
+                trunk = root.worldbody.add(
+                    "body", name=f"robot{i}", pos=[float(ax), float(ay), TRUNK_HEIGHT]
+                )
+                trunk.add("freejoint", name=f"robot{i}_root")
+                self.add_robot(root, trunk, i, controller)
+                platform = trunk.add("body", name=f"robot{i}_platform", pos=[0, 0, PLATFORM_OFFSET])
+                platform.add(
+                    "joint", name=f"robot{i}_platform", type="hinge", axis=[0, 0, 1], damping=0.2
+                )
+                self.add_platform_geom(platform, i)
+                # the weld's reference pose is that of qpos0 (every yaw zero)
+                root.equality.add(
+                    "weld",
+                    name=f"platform{i}",
+                    body1="payload",
+                    body2=f"robot{i}_platform",
+                    solref=[0.01, 1],
+                )
+            add_trunk_sensors(root, self.team.n_robots)
+
+    team_model = Welded(base.team, base.team_model.spec)
+    root = mjcf.RootElement(model="welded")
+    root.compiler.angle = "radian"
+    root.option.timestep = float(model.opt.timestep)
+    root.option.integrator = team_model.integrator
+    base.scene.add_to(root)
+    team_model.build(root, base.controller)
+    add_collision_sensors(root, base.team, team_model.obstacle_body)
+    welded = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
+    copy_obstacle_layout(model, welded)
+
+    kinematics = base.team_model.kinematics
+    joints = [mujoco.mj_id2name(welded, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(welded.njnt)]
+    actuators = [welded.actuator(a).name for a in range(welded.nu)]
+    ctrl_index = np.array([model.actuator(name).id for name in actuators])
+
+    def convert(qpos, qvel, ctrl):
+        q, v = np.zeros(welded.nq), np.zeros(welded.nv)
+        tq, tv = torch.from_numpy(qpos)[None], torch.from_numpy(qvel)[None]
+        position, quat = kinematics.pose(tq)
+        linear, angular = kinematics.velocity(tq, tv)
+        for j, name in enumerate(joints):
+            a, d = welded.jnt_qposadr[j], welded.jnt_dofadr[j]
+            if name.endswith("_root"):
+                i = int(name[len("robot") : -len("_root")])
+                q[a : a + 3], q[a + 3 : a + 7] = position[0, i], quat[0, i]
+                v[d : d + 3] = linear[0, i]
+                v[d + 3 : d + 6] = quat_rotate_inverse(quat[0, i], angular[0, i])
+            else:
+                src = model.joint(name)
+                q[a], v[d] = qpos[src.qposadr[0]], qvel[src.dofadr[0]]
+        return q, v, ctrl[ctrl_index]
+
+    return welded, convert
 
 
 def variants(model, robot: str, base=None) -> dict:
@@ -81,6 +185,9 @@ def variants(model, robot: str, base=None) -> dict:
     loose.opt.tolerance = 1e-5
     out["tolerance-1e-5"] = loose
     if robot != "planar":
+        implicit = copy.deepcopy(model)
+        implicit.opt.integrator = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
+        out["implicitfast"] = implicit
         floor_all = copy.deepcopy(model)
         floor_all.geom_conaffinity[model.geom("ground").id] = 1  # TEAM_BIT
         out["floor-all"] = floor_all
@@ -114,10 +221,23 @@ def measure(scene: str, robot: str, rounds: int, steps: int, states: int) -> lis
 
     runs = {}
     # the per-env model of simulation 0 (its own obstacle layout, e.g. the forest's trees)
-    for name, model in variants(base.batch.get_model(0), robot, base).items():
-        runs[name] = (model, mujoco.MjData(model), {t: float("inf") for t in TIMERS})
+    model0 = base.batch.get_model(0)
+    for name, model in variants(model0, robot, base).items():
+        runs[name] = (model, mujoco.MjData(model), {t: float("inf") for t in TIMERS}, starts)
+    if robot != "planar":  # the welded team steps the same states, in its own layout
+        welded, convert = welded_team(base, model0)
+        states = [convert(*state) for state in starts]
+        runs["welded"] = (welded, mujoco.MjData(welded), {t: float("inf") for t in TIMERS}, states)
+        before = copy.deepcopy(welded)  # the whole legged model of before: also implicitfast
+        before.opt.integrator = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
+        runs["welded-implicitfast"] = (
+            before,
+            mujoco.MjData(before),
+            {t: float("inf") for t in TIMERS},
+            states,
+        )
 
-    def step_from_every_start(model, data) -> dict:
+    def step_from_every_start(model, data, starts) -> dict:
         total = dict.fromkeys(TIMERS, 0.0)
         for qpos, qvel, ctrl in starts:
             data.qpos[:], data.qvel[:], data.ctrl[:] = qpos, qvel, ctrl
@@ -134,8 +254,8 @@ def measure(scene: str, robot: str, rounds: int, steps: int, states: int) -> lis
     rng = np.random.default_rng(0)
     for _ in range(rounds):
         rng.shuffle(order)  # no variant always first (caches, frequency)
-        for model, data, best in order:
-            for t, value in step_from_every_start(model, data).items():
+        for model, data, best, states in order:
+            for t, value in step_from_every_start(model, data, states).items():
                 best[t] = min(best[t], value)
     shipped = runs["shipped"][2]["STEP"]
     return [
@@ -146,7 +266,7 @@ def measure(scene: str, robot: str, rounds: int, steps: int, states: int) -> lis
             **{f"{t.lower()}_us": round(best[t], 2) for t in TIMERS},
             "step_vs_shipped": round(best["STEP"] / shipped, 3),
         }
-        for name, (_, data, best) in runs.items()
+        for name, (_, _, best, _) in runs.items()
     ]
 
 

@@ -2,6 +2,7 @@
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -368,12 +369,51 @@ def test_each_obstacle_is_a_static_body_of_its_own_where_the_layout_puts_it(robo
         assert torch.allclose(trees, env.obstacle_layout[e].to(trees.dtype), atol=1e-6)
 
 
-def test_physics_options_world_body_variant_keeps_every_obstacle_in_place(load_benchmark):
+@pytest.mark.parametrize("robot", ["planar", "go2"])
+def test_physics_options_world_body_variant_keeps_every_obstacle_in_place(load_benchmark, robot):
     bench = load_benchmark("physics_options")
-    env = TransportEnv("forest", num_envs=1, seed=3, num_threads=1, robot="go2")
+    env = TransportEnv("forest", num_envs=1, seed=3, num_threads=1, robot=robot)
     env.reset()
     model = env.batch.get_model(0)
     flat = bench.world_body_obstacles(env, model)
     assert (flat.geom_bodyid[_obstacle_geoms(flat)] == 0).all()  # all in the world body
     assert np.allclose(_geom_xy(flat), _geom_xy(model), atol=1e-9)
     assert flat.nq == model.nq and flat.nu == model.nu  # the same states step in both
+    # and the team is the very same: from one state, both models simulate the same motion
+    # (a variant that moved the team's geoms once made the Go2 team fall over)
+    state = env.batch.get_data(0)
+    runs = []
+    for m in (model, flat):
+        data = mujoco.MjData(m)
+        data.qpos[:], data.qvel[:], data.ctrl[:] = state.qpos, state.qvel, state.ctrl
+        for _ in range(60):
+            mujoco.mj_step(m, data)
+        runs.append(data.qpos.copy())
+    assert np.allclose(runs[0], runs[1], atol=1e-9)
+
+
+def test_physics_options_welded_variant_is_the_same_team_in_the_same_state(load_benchmark):
+    # the benchmark's welded team (every trunk free, a weld closing the loop) against
+    # today's tree: the mapped state puts every body where the tree has it, and a few
+    # steps later the two simulations still agree (the weld is soft, so not to the digit)
+    bench = load_benchmark("physics_options")
+    env = TransportEnv("gate", num_envs=1, seed=0, num_threads=1, robot="go2")
+    env.reset()
+    model = env.batch.get_model(0)
+    welded, convert = bench.welded_team(env, model)
+    assert welded.neq == 1 and welded.nv == model.nv + 6
+    state = env.batch.get_data(0)
+    qpos, qvel, ctrl = convert(state.qpos, state.qvel, state.ctrl)
+    runs = []
+    for m, q, v, c in ((model, state.qpos, state.qvel, state.ctrl), (welded, qpos, qvel, ctrl)):
+        data = mujoco.MjData(m)
+        data.qpos[:], data.qvel[:], data.ctrl[:] = q, v, c
+        mujoco.mj_forward(m, data)
+        start = {b: data.xpos[m.body(b).id].copy() for b in ("robot0", "robot1", "payload")}
+        for _ in range(20):
+            mujoco.mj_step(m, data)
+        end = {b: data.xpos[m.body(b).id].copy() for b in ("robot0", "robot1", "payload")}
+        runs.append((start, end))
+    for b in ("robot0", "robot1", "payload"):
+        assert np.allclose(runs[0][0][b], runs[1][0][b], atol=1e-9)
+        assert np.allclose(runs[0][1][b], runs[1][1][b], atol=5e-3)

@@ -51,10 +51,18 @@ def test_model_carries_the_published_figures():
     env = legged(num_envs=1)
     m = env.mj_model
     trunk = m.body("robot0").id
-    subtree = [b for b in range(m.nbody) if _ancestor(m, b, trunk)]
-    platform_and_rod = m.body_mass[m.body("robot0_platform").id] + m.body_mass[m.body("payload").id]
-    robot_mass = m.body_mass[subtree].sum() - platform_and_rod
+
+    def subtree_mass(name):
+        root = m.body(name).id
+        return m.body_mass[[b for b in range(m.nbody) if _ancestor(m, b, root)]].sum()
+
+    # robot 0 without what its platform carries (the rod and the other robots); robot 1
+    robot_mass = subtree_mass("robot0") - subtree_mass("robot0_platform")
     assert robot_mass == pytest.approx(GO2.mass, abs=1e-6) and 14.5 < robot_mass < 15.5
+    assert subtree_mass("robot1") == pytest.approx(GO2.mass, abs=1e-6)
+    # one kinematic tree: robot 1 hangs from the rod, no weld closes a loop
+    assert m.neq == 0 and m.body_parentid[m.body("robot1").id] == m.body("robot1_platform").id
+    assert m.nv == 6 + 2 * 12 + 2  # the root's free joint, the legs, the two platform hinges
     assert m.body_mass[trunk] == pytest.approx(6.921)
     hip = m.body("robot0_FL_hip").pos
     assert hip.tolist() == pytest.approx([0.1934, 0.0465, 0.0])
@@ -67,7 +75,10 @@ def test_model_carries_the_published_figures():
     # primitive geometry only, and a yaw hinge under each platform
     assert not m.nmesh
     assert m.jnt_type[m.joint("robot1_platform").id] == mujoco.mjtJoint.mjJNT_HINGE
-    assert m.jnt_axis[m.joint("robot1_platform").id].tolist() == [0, 0, 1]
+    # robot 0's platform turns on its trunk, robot 1's trunk under its platform (about -z,
+    # so that both hinge angles are the platform's yaw minus the trunk's)
+    assert m.jnt_axis[m.joint("robot0_platform").id].tolist() == [0, 0, 1]
+    assert m.jnt_axis[m.joint("robot1_platform").id].tolist() == [0, 0, -1]
     assert m.opt.timestep == 0.005 and env.frame_skip == 35
 
 
@@ -128,7 +139,7 @@ def test_team_stands_still_for_two_seconds():
     drift = (td["agents", "position"][:, -1] - start).norm(dim=-1)
     assert drift.max() < 0.1
     assert not td["agents", "fell"].any() and not td["terminated"].any()
-    height = env._qpos[:, env.team_model.z_q]
+    height = env.team_model.kinematics.pose(env._qpos)[0][..., 2]
     assert ((height - TRUNK_HEIGHT).abs() < 0.02).all()
     # footsteps never count as collisions
     assert td["agents", "collision"].sum() == 0
@@ -263,6 +274,58 @@ def test_legged_team_of_one_and_of_three():
         )
         td = run(env, [0.0, 0.0, 0.0], steps=3)
         assert td["agents", "position"].shape[-2] == n and not td["agents", "fell"].any()
+
+
+@pytest.mark.parametrize("n_robots", [1, 2, 3])
+def test_team_kinematics_match_mujoco_on_random_states(n_robots):
+    # the tree's closed-form poses and velocities against MuJoCo's own kinematics
+    env = TransportEnv(
+        OPEN, num_envs=1, robot="go2", seed=0, num_threads=1, team=TeamSpec(n_robots=n_robots)
+    )
+    m, d = env.mj_model, mujoco.MjData(env.mj_model)
+    kin = env.team_model.kinematics
+    gen = torch.Generator().manual_seed(n_robots)
+    for _ in range(3):
+        d.qpos[:] = m.qpos0 + 0.5 * torch.randn(m.nq, generator=gen, dtype=torch.float64).numpy()
+        d.qvel[:] = torch.randn(m.nv, generator=gen, dtype=torch.float64).numpy()
+        mujoco.mj_normalizeQuat(m, d.qpos)
+        mujoco.mj_forward(m, d)
+        qpos, qvel = torch.from_numpy(d.qpos.copy())[None], torch.from_numpy(d.qvel.copy())[None]
+        position, quat = kin.pose(qpos)
+        linear, angular = kin.velocity(qpos, qvel)
+        for i in range(n_robots):
+            body = m.body(f"robot{i}").id
+            velocity = torch.zeros(6, dtype=torch.float64).numpy()
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, velocity, 0)
+            assert position[0, i].tolist() == pytest.approx(d.xpos[body].tolist(), abs=1e-9)
+            sign = 1.0 if float(quat[0, i] @ torch.from_numpy(d.xquat[body])) > 0 else -1.0
+            assert (sign * quat[0, i]).tolist() == pytest.approx(d.xquat[body].tolist(), abs=1e-9)
+            assert linear[0, i].tolist() == pytest.approx(velocity[3:].tolist(), abs=1e-9)
+            assert angular[0, i].tolist() == pytest.approx(velocity[:3].tolist(), abs=1e-9)
+        rod = m.body("payload").id
+        yaw = float(quat_yaw(torch.from_numpy(d.xquat[rod])))
+        expected = [*d.xpos[rod][:2].tolist(), yaw]
+        assert kin.payload(qpos)[0].tolist() == pytest.approx(expected, abs=1e-9)
+
+
+def test_controller_reads_the_trunk_sensors():
+    # after a forward pass the sensors hold the current state: they equal the kinematics
+    env = legged(num_envs=2)
+    env.reset()
+    td = run(env, [0.5, 0.2, 0.5], steps=3)
+    assert not td["agents", "fell"].any()
+    env.batch.forward()
+    quat, height, v_body, omega = env.controller.trunk_state()
+    position, expected_quat = env.team_model.kinematics.pose(env._qpos)
+    linear, angular = env.team_model.kinematics.velocity(env._qpos, env._qvel)
+    expected_quat = expected_quat.float()
+    assert torch.allclose(quat, expected_quat, atol=1e-5) or torch.allclose(
+        quat, -expected_quat, atol=1e-5
+    )
+    assert torch.allclose(height, position[..., 2].float(), atol=1e-5)
+    assert torch.allclose(v_body, quat_rotate_inverse(expected_quat, linear.float()), atol=1e-4)
+    assert torch.allclose(omega, quat_rotate_inverse(expected_quat, angular.float()), atol=1e-4)
+    assert v_body[..., 0].abs().max() > 0.1  # a walking state, not a trivial one
 
 
 # ------------------------------------------------------------------ policy adapter

@@ -13,8 +13,10 @@ inner loop in :meth:`advance` (for instance a PD policy every few substeps); see
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 
@@ -186,3 +188,11 @@ class PlanarVelocityController(LowLevelController):
             commands = self._lagged
         # One copy into MuJoCo's live control rows (float32 -> float64).
         self._ctrl.copy_(commands.reshape(self._shape[0], -1))
+
+
+def read_only_tensor(array: np.ndarray) -> torch.Tensor:
+    """A zero-copy tensor over one of ``mujoco.batch``'s read-only output arrays (e.g.
+    ``batch.bind("sensordata")``), never written."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # torch warns about read-only arrays
+        return torch.from_numpy(array)

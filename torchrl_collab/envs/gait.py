@@ -36,9 +36,9 @@ import mujoco.batch
 import numpy as np
 import torch
 
-from torchrl_collab.envs.controllers import LowLevelController
+from torchrl_collab.envs.controllers import LowLevelController, read_only_tensor
 from torchrl_collab.envs.go2 import GO2, Go2Spec, joint_names, leg_ik
-from torchrl_collab.envs.legged import TRUNK_HEIGHT, quat_rotate_inverse, stance_pose
+from torchrl_collab.envs.legged import TRUNK_HEIGHT, TRUNK_SENSORS, stance_pose
 
 #: Trot: the phase offset of each leg (FL, FR, RL, RR).
 TROT_OFFSETS = (0.0, 0.5, 0.5, 0.0)
@@ -99,16 +99,16 @@ class JointPDController(LowLevelController):
         self._ctrl = torch.from_numpy(batch.bind("ctrl"))[:, ids[0] : ids[0] + 12 * n_robots]
         self._qpos = torch.from_numpy(batch.bind("qpos"))
         self._qvel = torch.from_numpy(batch.bind("qvel"))
-        root_q = torch.tensor(
-            [int(model.joint(f"robot{i}_root").qposadr[0]) for i in range(n_robots)]
+        # the trunk sensors' 13 numbers per robot (add_trunk_sensors), in one gather
+        self._sensordata = read_only_tensor(batch.bind("sensordata"))
+        self._trunk_sensors = torch.tensor(
+            [
+                int(model.sensor(f"robot{i}_{key}").adr[0]) + k
+                for i in range(n_robots)
+                for key, _, dim in TRUNK_SENSORS
+                for k in range(dim)
+            ]
         )
-        root_v = torch.tensor(
-            [int(model.joint(f"robot{i}_root").dofadr[0]) for i in range(n_robots)]
-        )
-        self._z_q = root_q + 2
-        self._quat_q = (root_q[:, None] + 3 + torch.arange(4)).reshape(-1)
-        self._lin_v = (root_v[:, None] + torch.arange(3)).reshape(-1)
-        self._ang_v = (root_v[:, None] + 3 + torch.arange(3)).reshape(-1)
         joints = [model.joint(j) for i in range(n_robots) for j in joint_names(f"robot{i}")]
         self._joint_q = torch.tensor([int(j.qposadr[0]) for j in joints])
         self._joint_v = torch.tensor([int(j.dofadr[0]) for j in joints])
@@ -132,14 +132,12 @@ class JointPDController(LowLevelController):
     # ------------------------------------------------------------------ state
     def trunk_state(self):
         """Trunk quaternion ``[B, n, 4]``, height ``[B, n]``, body-frame linear and angular
-        velocity ``[B, n, 3]`` each (float32)."""
+        velocity ``[B, n, 3]`` each (float32), from the trunk sensors
+        (:func:`~torchrl_collab.envs.legged.add_trunk_sensors`: one physics step old)."""
         B, n = self.num_envs, self.n_robots
-        qpos, qvel = self._qpos, self._qvel
-        quat = qpos[:, self._quat_q].to(torch.float32).view(B, n, 4)
-        height = qpos[:, self._z_q].to(torch.float32)
-        v_world = qvel[:, self._lin_v].to(torch.float32).view(B, n, 3)
-        omega = qvel[:, self._ang_v].to(torch.float32).view(B, n, 3)  # body frame already
-        return quat, height, quat_rotate_inverse(quat, v_world), omega
+        state = self._sensordata.index_select(1, self._trunk_sensors).to(torch.float32)
+        quat, pos, v_body, omega = state.view(B, n, 13).split((4, 3, 3, 3), -1)
+        return quat, pos[..., 2], v_body, omega
 
     def joint_targets(self) -> torch.Tensor:
         raise NotImplementedError
@@ -205,11 +203,13 @@ class Go2GaitController(JointPDController):
         feedback: Raibert gain ``k`` on the velocity error at touchdown, s.
         max_stride: bound of a foot's offset from its nominal position, m.
         calibration_gain, calibration_offset: open loop, this trot on flat ground
-            achieves ``gain * command + offset`` per axis (vx, vy, yaw rate): it walks
-            backwards at about 0.23 m/s when asked to stand and reaches 0.90 of a
-            forward and 0.83 of a sideways command (fitted over the bounds with
-            ``python benchmarks/legged_tracking.py --calibrate``); the gait executes
-            ``(command - offset) / gain``.
+            achieves ``gain * command + offset`` per axis (vx, vy, yaw rate); the gait
+            executes ``(command - offset) / gain``. The defaults were fitted over the
+            bounds (``python benchmarks/legged_tracking.py --calibrate``) on the welded
+            team model integrated with implicitfast: a backward drift of 0.23 m/s,
+            0.90 of a forward and 0.83 of a sideways command. Today's model fits 0.80,
+            0.66 and 0.20 m/s, but tracks worse in closed loop with that refit (the
+            README's design notes), so the integral below absorbs the difference.
         integral: gain (1/s) of the integral of the (low-passed) velocity error that
             shifts the executed command; it removes what the calibration leaves.
         max_correction: bound of that shift, per axis (m/s, rad/s).

@@ -245,18 +245,8 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
             rgba=[0.2, 0.4, 0.8, 1],
         )
         body.add("site", name=f"robot{i}_centre", size=[0.02])
-        # Four collision points: box sites over the body's quadrants, a little
-        # larger than the body so that contact points on its surface fall inside.
-        quarter = [robot.length / 4 + 0.01, robot.width / 4 + 0.01, half[2] + 0.02]
-        for q, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, -1), (-1, 1))):
-            body.add(
-                "site",
-                name=f"robot{i}_point{q}",
-                type="box",
-                size=quarter,
-                pos=[sx * robot.length / 4, sy * robot.width / 4, 0],
-                rgba=[1, 0, 0, 0.1],
-            )
+        # a little larger than the body so that contact points on its surface fall inside
+        add_collision_points(body, f"robot{i}", robot, margin=0.01, half_height=half[2] + 0.02)
         controller.add_actuators(root, body, prefix=f"robot{i}", robot=robot)
 
     payload = root.worldbody.add("body", name="payload", pos=[0, 0, PAYLOAD_HEIGHT])
@@ -274,6 +264,24 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
             site1=f"payload_anchor{i}",
             site2=f"robot{i}_centre",
             solref=[0.02, 1],
+        )
+
+
+def add_collision_points(
+    body, prefix: str, robot: RobotSpec, *, margin: float, half_height: float, z: float = 0.0
+) -> None:
+    """Four collision points ``{prefix}_point0..3`` on ``body``: box sites over the quadrants
+    of the robot's footprint (FL, FR, RL, RR order: +x+y, +x-y, -x-y, -x+y), each
+    ``margin`` wider than its quadrant, ``2 half_height`` tall, centred at height ``z``."""
+    quarter = [robot.length / 4 + margin, robot.width / 4 + margin, half_height]
+    for q, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, -1), (-1, 1))):
+        body.add(
+            "site",
+            name=f"{prefix}_point{q}",
+            type="box",
+            size=quarter,
+            pos=[sx * robot.length / 4, sy * robot.width / 4, z],
+            rgba=[1, 0, 0, 0.1],
         )
 
 
@@ -400,6 +408,9 @@ class PlanarTeamModel:
     #: planar bases never fall: the env skips :meth:`fallen` (all False) at every step
     can_fall = False
     default_timestep = 0.0175
+    #: implicit in the actuators' velocity gains: keeps the stiff velocity actuators stable
+    #: at the coarse timestep
+    integrator = "implicitfast"
     #: the range-finder rays' height in the robot body's frame (above the robots, under
     #: the payload), for a check against MuJoCo's own rays
     range_height = RANGE_HEIGHT - ROBOT_HEIGHT

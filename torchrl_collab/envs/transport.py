@@ -10,8 +10,6 @@ on zero-copy views of MuJoCo's state rows; no per-env Python loop runs in
 
 from __future__ import annotations
 
-import warnings
-
 import mujoco
 import mujoco.batch
 import numpy as np
@@ -21,7 +19,11 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_collab.envs._mjcf import mjcf
-from torchrl_collab.envs.controllers import LowLevelController, PlanarVelocityController
+from torchrl_collab.envs.controllers import (
+    LowLevelController,
+    PlanarVelocityController,
+    read_only_tensor,
+)
 from torchrl_collab.envs.ranging import PlanarRangeFinders
 from torchrl_collab.envs.scenes import ObstacleGeometry, SceneLayout, TransportScene, make_scene
 from torchrl_collab.envs.team import (
@@ -248,8 +250,7 @@ class TransportEnv(EnvBase):
         root = mjcf.RootElement(model=f"transport_{self.scene.name}")
         root.compiler.angle = "radian"
         root.option.timestep = timestep
-        # implicitfast keeps stiff velocity actuators stable at a coarse timestep
-        root.option.integrator = "implicitfast"
+        root.option.integrator = self.team_model.integrator
         if not self.team_model.gravity:
             root.option.flag.gravity = "disable"  # planar: nothing moves along z
             x0, x1, y0, y1 = self.scene.bounds
@@ -288,7 +289,7 @@ class TransportEnv(EnvBase):
         self.controller.bind(batch, model, n)
         self._qpos = torch.from_numpy(batch.bind("qpos"))
         self._qvel = torch.from_numpy(batch.bind("qvel"))
-        self._sensordata = _read_only_tensor(batch.bind("sensordata"))
+        self._sensordata = read_only_tensor(batch.bind("sensordata"))
         self._state_np = batch.state
         self._saved_state = np.empty_like(self._state_np)
         self._warning_np = batch.warning
@@ -715,13 +716,6 @@ def _all_finite(tensor: torch.Tensor) -> bool:
     if tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64):
         return bool(np.isfinite(tensor.detach().numpy()).all())
     return bool(torch.isfinite(tensor).all())
-
-
-def _read_only_tensor(array: np.ndarray) -> torch.Tensor:
-    """A zero-copy tensor over one of MuJoCo's read-only output arrays (never written)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # torch warns about read-only arrays
-        return torch.from_numpy(array)
 
 
 def _uniform(
