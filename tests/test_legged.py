@@ -308,6 +308,17 @@ def test_team_kinematics_match_mujoco_on_random_states(n_robots):
         assert kin.payload(qpos)[0].tolist() == pytest.approx(expected, abs=1e-9)
 
 
+def test_team_kinematics_refuses_a_model_it_cannot_read():
+    import copy
+
+    from torchrl_collab.envs.legged import TeamKinematics
+
+    model = copy.deepcopy(legged(num_envs=1).mj_model)
+    model.body("robot1_platform").quat[:] = [math.cos(0.1), 0.0, 0.0, math.sin(0.1)]
+    with pytest.raises(ValueError, match="must not be rotated"):
+        TeamKinematics(model, 2)
+
+
 def test_controller_reads_the_trunk_sensors():
     # after a forward pass the sensors hold the current state: they equal the kinematics
     env = legged(num_envs=2)

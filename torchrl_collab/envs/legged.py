@@ -188,6 +188,12 @@ class TeamKinematics:
         self.hinge_q = torch.tensor([int(j.qposadr[0]) for j in hinges])
         self.hinge_v = torch.tensor([int(j.dofadr[0]) for j in hinges])
         body = model.body
+        names = ["robot0_platform", "payload"]
+        names += [f"robot{i}{part}" for i in range(1, n_robots) for part in ("_platform", "")]
+        if any(body(name).quat.tolist() != [1.0, 0.0, 0.0, 0.0] for name in names):
+            raise ValueError(
+                f"TeamKinematics: the bodies {names} must not be rotated in their parents"
+            )
         lift = torch.as_tensor(body("robot0_platform").pos.copy(), dtype=torch.float64)
         rod = torch.as_tensor(body("payload").pos.copy(), dtype=torch.float64)
         offsets = [-lift]
@@ -202,9 +208,9 @@ class TeamKinematics:
     def pose(self, qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Every trunk's world position ``[B, n, 3]`` and quaternion ``[B, n, 4]``."""
         q0, theta = qpos[:, self.quat_q], qpos[:, self.hinge_q]
-        lift, offsets = self.lift.to(q0.dtype), self.offsets.to(q0.dtype)
-        arm = quat_rotate(q0[:, None], lift + _rotate_z(theta[:, :1], offsets))
         theta0 = theta[:, :1]
+        lift, offsets = self.lift.to(q0.dtype), self.offsets.to(q0.dtype)
+        arm = quat_rotate(q0[:, None], lift + _rotate_z(theta0, offsets))
         return qpos[:, None, self.pos_q] + arm, _quat_mul(q0[:, None], _quat_z(theta0 - theta))
 
     def velocity(self, qpos: torch.Tensor, qvel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
