@@ -157,7 +157,7 @@ def add_go2(
     floor_bit: int,
     rgba=(0.2, 0.4, 0.8, 1),
 ) -> None:
-    """Add a Go2's trunk geom and legs to ``body`` (a PyMJCF body with a free joint).
+    """Add a Go2's trunk geom and legs to ``body`` (a PyMJCF trunk body: the free root or one on a hinge).
 
     Collision bits: every part collides with obstacles, and only the feet with the
     floor (a trunk low enough to touch it is a fall, which ends the episode), so the
