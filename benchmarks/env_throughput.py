@@ -38,7 +38,13 @@ VMAS_REFERENCE = {300: 2500.0, 3000: 7000.0}
 
 
 def measure(
-    num_envs: int, threads: int, rounds: int, steps: int, scene: str, robot: str = "planar"
+    num_envs: int,
+    threads: int,
+    rounds: int,
+    steps: int,
+    scene: str,
+    robot: str = "planar",
+    clearance_margin: float | None = None,
 ) -> dict:
     import numpy as np
     import torch
@@ -46,7 +52,14 @@ def measure(
     from torchrl_collab.envs import make_env
 
     torch.set_num_threads(1)
-    env = make_env(scene, num_envs=num_envs, seed=0, num_threads=threads, robot=robot)
+    env = make_env(
+        scene,
+        num_envs=num_envs,
+        seed=0,
+        num_threads=threads,
+        robot=robot,
+        clearance_margin=clearance_margin,
+    )
     base = env.base_env
     import mujoco.batch
 
@@ -91,6 +104,7 @@ def measure(
         "threads": threads,
         "frame_skip": base.frame_skip,
         "robot": robot,
+        "clearance_margin": clearance_margin,
         "raw_steps_per_s": raw_rate,
         "env_steps_per_s": env_rate,
         "ratio": env_rate / raw_rate,
@@ -111,6 +125,12 @@ def main() -> None:
     )
     parser.add_argument("--scene", default="gate")
     parser.add_argument("--robot", default="planar", choices=["planar", "go2"])
+    parser.add_argument(
+        "--clearance-margin",
+        type=float,
+        default=None,
+        help="the env also computes the team's clearance and ClearanceCost (a training option)",
+    )
     parser.add_argument("--json", default=None, help="also write the results to this file")
     parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -120,7 +140,15 @@ def main() -> None:
         steps = steps if args.robot == "planar" or args.steps else max(5, steps // 10)
         print(
             json.dumps(
-                measure(args.sizes[0], args.threads, args.rounds, steps, args.scene, args.robot)
+                measure(
+                    args.sizes[0],
+                    args.threads,
+                    args.rounds,
+                    steps,
+                    args.scene,
+                    args.robot,
+                    args.clearance_margin,
+                )
             )
         )
         return
@@ -144,6 +172,8 @@ def main() -> None:
         ]
         if args.steps:
             cmd += ["--steps", str(args.steps)]
+        if args.clearance_margin is not None:
+            cmd += ["--clearance-margin", str(args.clearance_margin)]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
 

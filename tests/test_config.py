@@ -107,6 +107,8 @@ NON_DEFAULT = dict(
     lagrangian_max_step=0.02,
     budget_horizon="discounted",
     cost_penalty=2.0,
+    clearance_margin=0.08,
+    clearance_weight=2.0,
     actor_lr=1e-3,
     critic_lr=2e-3,
     epochs=2,
@@ -345,6 +347,12 @@ def _penalty(env):
     return [t.coeff for t in env.transform if isinstance(t, CostPenalty)]
 
 
+def _clearance(env):
+    from torchrl_collab.envs import ClearanceCost
+
+    return [(t.margin, t.weight) for t in env.transform if isinstance(t, ClearanceCost)]
+
+
 #: field -> check(get, value): ``get(method)`` is the Built of that method.
 CHECKS = {
     "method": _check_method,
@@ -414,6 +422,12 @@ CHECKS = {
         and _penalty(b("mappo").env) == [v]
         and _penalty(b("safe_happo").env) == []
     ),
+    "clearance_margin": lambda b, v: (
+        _clearance(b("safe_happo").env) == [(v, NON_DEFAULT["clearance_weight"])]
+        and b("safe_happo").env.base_env.report_clearance
+        and "clearance" not in str(b("safe_happo").recorded["evaluate"]["env_kwargs"])
+    ),
+    "clearance_weight": lambda b, v: _clearance(b("mappo").env)[0][1] == v,
     "actor_lr": lambda b, v: (
         all(_lr(o) == v for o in b("safe_happo").update.actor_optimizers)
         and _lr(b("mappo").update.optimizer) == v

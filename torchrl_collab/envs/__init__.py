@@ -31,6 +31,7 @@ from torchrl_collab.envs.team import (
     make_team,
 )
 from torchrl_collab.envs.transforms import (
+    ClearanceCost,
     CollisionCost,
     CostPenalty,
     DestinationReward,
@@ -41,6 +42,7 @@ from torchrl_collab.envs.transforms import (
 from torchrl_collab.envs.transport import ROBOT_FEATURES, ROBOTS, TransportEnv
 
 __all__ = [
+    "ClearanceCost",
     "CollisionCost",
     "CostPenalty",
     "DestinationReward",

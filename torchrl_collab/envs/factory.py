@@ -6,6 +6,7 @@ from torchrl.envs import Compose, TransformedEnv
 
 from torchrl_collab.envs.scenes import TransportScene
 from torchrl_collab.envs.transforms import (
+    ClearanceCost,
     CollisionCost,
     CostPenalty,
     DestinationReward,
@@ -32,6 +33,8 @@ def make_env(
     weights: dict[str, float] | None = None,
     cost_penalty: float | None = None,
     hold_destination: bool = True,
+    clearance_margin: float | None = None,
+    clearance_weight: float = 1.0,
     **env_kwargs,
 ) -> TransformedEnv:
     """A :class:`TransportEnv` with the paper's reward and cost terms and the episode metrics.
@@ -49,6 +52,11 @@ def make_env(
         hold_destination: pay the destination reward for the steps the team
             would have held the destination until truncation (see
             :class:`DestinationReward`); ``False`` pays the plain indicator.
+        clearance_margin: if set (m), a team part within it of an obstacle at the end of
+            a step costs ``clearance_weight`` (:class:`ClearanceCost`, a training-time
+            safety margin; not one of the paper's terms), and the env reports the
+            clearances (``clearance=True``).
+        clearance_weight: ``w_k`` of that term, per part and step.
         **env_kwargs: forwarded to :class:`TransportEnv`.
 
     Examples:
@@ -66,6 +74,8 @@ def make_env(
             f"weights: unknown terms {sorted(unknown)}; allowed: {sorted(PAPER_WEIGHTS)}"
         )
     w = {**PAPER_WEIGHTS, **(weights or {})}
+    if clearance_margin is not None:
+        env_kwargs = {**env_kwargs, "clearance": True}
     base = TransportEnv(scene, num_envs=num_envs, seed=seed, **env_kwargs)
     transforms = [
         MoveForwardReward(w["move_forward"]),
@@ -77,6 +87,8 @@ def make_env(
         OpposingCommandCost(w["opposing_command"]),
         CollisionCost(w["collision"]),
     ]
+    if clearance_margin is not None:
+        transforms.append(ClearanceCost(clearance_margin, clearance_weight))
     if cost_penalty is not None:
         transforms.append(CostPenalty(cost_penalty))
     transforms.append(EpisodeMetrics(control_dt=base.control_dt, max_steps=base.max_steps))

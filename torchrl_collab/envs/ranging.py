@@ -44,7 +44,8 @@ class PlanarRangeFinders:
         num_rays: rays per robot (``>= 1``); ray ``r`` points ``2 pi r / num_rays``
             from the robot's heading (counter-clockwise), so ray 0 looks ahead.
         cutoff: longest reading, in m (``> 0``): a ray that meets nothing closer reads it.
-        obstacles: the obstacles of every env (:class:`ObstacleGeometry`).
+        obstacles: the obstacles of every env (:class:`ObstacleGeometry`), read live:
+            :meth:`place` moves them in that object.
 
     Examples:
         >>> import torch
@@ -65,12 +66,11 @@ class PlanarRangeFinders:
             raise ValueError(f"cutoff must be > 0, got {cutoff!r}")
         self.num_rays, self.cutoff = num_rays, float(cutoff)
         self.angles = torch.arange(num_rays, dtype=torch.float32) * (2 * math.pi / num_rays)
-        self.cylinder = obstacles.cylinder.clone()
-        self.centre = obstacles.centre.to(torch.float32).clone()  # [B, K, 2]
-        self.half_size = obstacles.half_size.to(torch.float32).clone()  # [B, K, 2]
-        self.yaw = obstacles.yaw.to(torch.float32).clone()  # [B, K]
-        self._circles = self.cylinder.nonzero().squeeze(-1)
-        self._boxes = (~self.cylinder).nonzero().squeeze(-1)
+        # read live, not copied: place() moves them, and the env shares one geometry
+        # (ObstacleGeometry.live_copy) between its range finders and its clearance
+        self.obstacles = obstacles
+        self._circles = obstacles.cylinder.nonzero().squeeze(-1)
+        self._boxes = (~obstacles.cylinder).nonzero().squeeze(-1)
 
     def place(
         self,
@@ -80,14 +80,9 @@ class PlanarRangeFinders:
         half_size: torch.Tensor | None = None,
         yaw: torch.Tensor | None = None,
     ) -> None:
-        """Move obstacles ``columns`` ``[M]`` of envs ``ids`` ``[k]``: ``centre`` ``[k, M, 2]``,
-        and where given their boxes' ``half_size`` ``[k, M, 2]`` and ``yaw`` ``[k, M]``."""
-        rows, cols = ids[:, None], columns[None, :]
-        self.centre[rows, cols] = centre.to(torch.float32)
-        if half_size is not None:
-            self.half_size[rows, cols] = half_size.to(torch.float32)
-        if yaw is not None:
-            self.yaw[rows, cols] = yaw.to(torch.float32)
+        """Move obstacles ``columns`` ``[M]`` of envs ``ids`` ``[k]``
+        (:meth:`ObstacleGeometry.place`)."""
+        self.obstacles.place(ids, columns, centre, half_size, yaw)
 
     def __call__(
         self, origin: torch.Tensor, heading: torch.Tensor, envs: torch.Tensor | None = None
@@ -102,13 +97,15 @@ class PlanarRangeFinders:
         # what does not depend on the ray is computed per robot and obstacle ([B, n, 1, K])
         for columns, cast in ((self._circles, self._circle), (self._boxes, self._box)):
             if len(columns):
-                w = origin[:, :, None, :] - self.centre[rows][:, None, columns]  # [B, n, K, 2]
+                w = (
+                    origin[:, :, None, :] - self.obstacles.centre[rows][:, None, columns]
+                )  # [B, n, K, 2]
                 t = cast(rows, columns, w[..., 0][:, :, None], w[..., 1][:, :, None], ux, uy)
                 torch.minimum(reading, t.amin(-1), out=reading)
         return reading
 
     def _circle(self, rows, columns, wx, wy, ux, uy) -> torch.Tensor:
-        radius = self.half_size[rows][:, None, None, columns, 0]  # [B, 1, 1, K]
+        radius = self.obstacles.half_size[rows][:, None, None, columns, 0]  # [B, 1, 1, K]
         q = wx * wx + wy * wy - radius * radius  # > 0 outside
         b = wx * ux + wy * uy  # [B, n, R, K]
         disc = b * b - q
@@ -117,9 +114,9 @@ class PlanarRangeFinders:
         return t.masked_fill_((disc < 0) | (t < 0), torch.inf)
 
     def _box(self, rows, columns, wx, wy, ux, uy) -> torch.Tensor:
-        yaw = self.yaw[rows][:, None, None, columns]  # [B, 1, 1, K]
+        yaw = self.obstacles.yaw[rows][:, None, None, columns]  # [B, 1, 1, K]
         cos, sin = yaw.cos(), yaw.sin()
-        half = self.half_size[rows][:, None, None, columns]
+        half = self.obstacles.half_size[rows][:, None, None, columns]
         near = far = None
         # in the box's own frame, axis by axis; a zero direction component gives +-inf
         # (its slab then spans every t or none, as the limit does)

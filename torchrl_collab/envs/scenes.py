@@ -768,6 +768,35 @@ class ObstacleGeometry:
             labels=scene.obstacle_labels(),
         )
 
+    def live_copy(self) -> ObstacleGeometry:
+        """A float32 copy with tensors of its own, for a consumer that :meth:`place` updates
+        in place (the env shares one between its range finders and its clearance)."""
+        return ObstacleGeometry(
+            cylinder=self.cylinder.clone(),
+            centre=self.centre.to(torch.float32).clone(),
+            half_size=self.half_size.to(torch.float32).clone(),
+            yaw=self.yaw.to(torch.float32).clone(),
+            labels=self.labels,
+        )
+
+    def place(
+        self,
+        ids: torch.Tensor,
+        columns: torch.Tensor,
+        centre: torch.Tensor,
+        half_size: torch.Tensor | None = None,
+        yaw: torch.Tensor | None = None,
+    ) -> None:
+        """Move obstacles ``columns`` ``[M]`` of envs ``ids`` ``[k]``, in place: ``centre``
+        ``[k, M, 2]``, and where given their boxes' ``half_size`` ``[k, M, 2]`` and ``yaw``
+        ``[k, M]``."""
+        rows, cols = ids[:, None], columns[None, :]
+        self.centre[rows, cols] = centre.to(self.centre.dtype)
+        if half_size is not None:
+            self.half_size[rows, cols] = half_size.to(self.half_size.dtype)
+        if yaw is not None:
+            self.yaw[rows, cols] = yaw.to(self.yaw.dtype)
+
     def select(self, env: int) -> ObstacleGeometry:
         """The geometry of env ``env`` alone (``B = 1``)."""
         return ObstacleGeometry(

@@ -289,7 +289,7 @@ def add_payload_geometry(payload, team: TeamSpec) -> None:
     """The payload's rods (capsules between neighbouring anchors, colliding with obstacles),
     a collision-point site over each, or a small puck for a single robot."""
     anchors = team.anchors()
-    segments = _payload_segments(anchors)
+    segments = payload_segments(anchors)
     rod_mass = team.payload_mass / max(len(segments), 1)
     for k, (a, b) in enumerate(segments):
         payload.add(
@@ -344,7 +344,7 @@ def add_collision_sensors(
     for i in range(team.n_robots):
         for q in range(4):
             names.append(f"robot{i}_point{q}")
-    names.extend(f"payload_point{k}" for k in range(len(_payload_segments(team.anchors()))))
+    names.extend(f"payload_point{k}" for k in range(len(payload_segments(team.anchors()))))
     for name in names:
         match = {} if obstacle_body is None else {"subtree2": obstacle_body}
         root.sensor.add(
@@ -385,7 +385,9 @@ def add_contact_position_sensors(
     return out
 
 
-def _payload_segments(anchors: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def payload_segments(anchors: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The payload's rods as (start, end) anchor pairs in its frame: none for one robot,
+    the one rod between two, the polygon's edges for more."""
     n = len(anchors)
     if n < 2:
         return []

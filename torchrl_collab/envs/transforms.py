@@ -22,6 +22,9 @@ Environments via Safe Reinforcement Learning"), Section II-B, with
 - :class:`DestinationReward`: ``r_d = w_d I(|p_t - p_d| < b)``
 - :class:`OpposingCommandCost`: ``c_m = w_m I(a_l^a a_l^b < 0)``
 - :class:`CollisionCost`: ``c_c = w_c sum_i I(o_i > 0)``
+
+Not in the paper: :class:`ClearanceCost`, ``c_k = w_k sum_j I(d_j < margin)``, a
+training-time safety margin on each team part's clearance ``d_j``.
 """
 
 from __future__ import annotations
@@ -290,6 +293,66 @@ class CollisionCost(_TeamTerm):
         for key in self.collision_keys:
             points = next_tensordict.get(key)
             count = count + (points > 0).flatten(batch_dims).sum(-1, keepdim=True)
+        return count * self.weight
+
+
+class ClearanceCost(_TeamTerm):
+    """``c_k = weight * sum_j I(d_j < margin)``: team parts within ``margin`` of an obstacle.
+
+    Not one of the paper's terms: a training-time safety margin. ``d_j`` is the
+    clearance of team part ``j`` (each robot and the payload,
+    :class:`~torchrl_collab.envs.clearance.TeamClearance`, at the end of the step). The
+    contact cost ``c_c`` cannot tell a path that passes an obstacle by 1 cm from one
+    that passes by 30 cm, and a policy that learns the first touches in a few trials in a
+    hundred; pricing the margin makes the learnt paths keep it. The evaluation counts
+    contacts only (:class:`EpisodeMetrics`' ``collided``), so the margin is not in its figures.
+
+    Keyword Args:
+        margin: clearance below which a part costs, in m (``> 0``).
+        weight: ``w_k``, per part and step (1 by default: a fifth of one contact point's
+            ``w_c``, since a near miss is not a collision).
+        clearance_keys: entries of clearances in m, each ``[*B, ...]``
+            (:class:`~torchrl_collab.envs.TransportEnv` with ``clearance=True``).
+        term_key: where the term is written.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_collab.envs import TransportEnv
+        >>> env = TransformedEnv(
+        ...     TransportEnv("gate", num_envs=2, seed=0, clearance=True), ClearanceCost(0.05))
+        >>> td = env.rollout(2)
+        >>> td["next", "cost_terms", "clearance"].shape
+        torch.Size([2, 2, 1])
+        >>> ClearanceCost(0.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: ClearanceCost: margin must be a finite number > 0, got 0.0
+    """
+
+    def __init__(
+        self,
+        margin: float,
+        weight: float = 1.0,
+        *,
+        clearance_keys: Sequence[NestedKey] = (("agents", "clearance"), ("payload", "clearance")),
+        term_key: NestedKey = ("cost_terms", "clearance"),
+    ):
+        margin = float(margin)
+        if not 0 < margin < float("inf"):
+            raise ValueError(f"ClearanceCost: margin must be a finite number > 0, got {margin}")
+        if not clearance_keys:
+            raise ValueError("ClearanceCost: clearance_keys must name at least one entry")
+        super().__init__(in_keys=list(clearance_keys), term_key=term_key, team_key=TEAM_COST_KEY)
+        self.margin = margin
+        self.weight = _check_weight("ClearanceCost", "weight", weight)
+        self.clearance_keys = list(clearance_keys)
+
+    def term(self, tensordict, next_tensordict):
+        batch_dims = len(_batch_shape(next_tensordict, self.team_key))
+        count = 0
+        for key in self.clearance_keys:
+            near = next_tensordict.get(key) < self.margin
+            count = count + near.flatten(batch_dims).sum(-1, keepdim=True)
         return count * self.weight
 
 

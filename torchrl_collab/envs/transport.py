@@ -10,6 +10,8 @@ on zero-copy views of MuJoCo's state rows; no per-env Python loop runs in
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import mujoco.batch
 import numpy as np
@@ -19,6 +21,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_collab.envs._mjcf import mjcf
+from torchrl_collab.envs.clearance import TeamClearance
 from torchrl_collab.envs.controllers import (
     LowLevelController,
     PlanarVelocityController,
@@ -32,6 +35,7 @@ from torchrl_collab.envs.team import (
     add_collision_sensors,
     add_contact_position_sensors,
     make_team,
+    payload_segments,
 )
 
 #: Robot choices: ``"planar"`` velocity bases, or ``"go2"`` quadrupeds on legs.
@@ -158,6 +162,12 @@ class TransportEnv(EnvBase):
         range_cutoff: range finders' maximum distance, in m.
         contact_positions: also report where each collision point touched (one more
             contact sensor per point, ``data="pos"``, read from the recorded substeps).
+        clearance: also report each robot's and the payload's distance to the nearest
+            obstacle at the end of the step, ``("agents", "clearance")`` ``[B, n, 1]`` and
+            ``("payload", "clearance")`` ``[B, 1]`` in m, up to ``clearance_cutoff``
+            (:class:`~torchrl_collab.envs.clearance.TeamClearance`; what
+            :class:`~torchrl_collab.envs.transforms.ClearanceCost` reads).
+        clearance_cutoff: the largest clearance reported, in m.
 
     Examples:
         >>> import torch
@@ -193,6 +203,8 @@ class TransportEnv(EnvBase):
         range_rays: int | None = None,
         range_cutoff: float = 3.0,
         contact_positions: bool = False,
+        clearance: bool = False,
+        clearance_cutoff: float = 1.0,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -224,6 +236,8 @@ class TransportEnv(EnvBase):
             raise ValueError(f"range_rays must be >= 0, got {range_rays}")
         if not range_cutoff > 0:
             raise ValueError(f"range_cutoff must be > 0, got {range_cutoff}")
+        if not clearance_cutoff > 0:
+            raise ValueError(f"clearance_cutoff must be > 0, got {clearance_cutoff}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.num_envs = num_envs
         self.n_agents = self.team.n_robots
@@ -233,6 +247,7 @@ class TransportEnv(EnvBase):
         self.arrival_radius = arrival_radius
         self.range_cutoff = range_cutoff
         self.contact_positions = bool(contact_positions)
+        self.report_clearance, self.clearance_cutoff = bool(clearance), float(clearance_cutoff)
 
         self.mjcf_model = self._build_mjcf(physics_timestep)
         self.mj_model = mujoco.MjModel.from_xml_string(
@@ -303,10 +318,26 @@ class TransportEnv(EnvBase):
         if self._movable_names:
             self._geom_pos = self._expanded("geom_pos")
             self._movable_ids = torch.tensor([model.geom(g).id for g in self._movable_names])
-        # cast in torch once per control step (see ranging.py for why not MuJoCo's sensors)
+        # the obstacles as torch sees them, moved with every redrawn layout: one geometry
+        # for the range finders (cast once per control step; ranging.py says why not
+        # MuJoCo's sensors) and the clearance
+        self._obstacles = self.obstacle_geometry.live_copy()
         self.range_finders = (
-            PlanarRangeFinders(self.range_rays, self.range_cutoff, self.obstacle_geometry)
+            PlanarRangeFinders(self.range_rays, self.range_cutoff, self._obstacles)
             if self.range_rays
+            else None
+        )
+        self.clearance = (
+            TeamClearance(
+                self._obstacles,
+                torch.tensor([[r.length / 2, r.width / 2] for r in self.team.robot_specs]),
+                torch.as_tensor(
+                    np.array(payload_segments(self.team.anchors())), dtype=torch.float32
+                ).reshape(-1, 2, 2),
+                rod_radius=self.team.payload_radius,
+                cutoff=self.clearance_cutoff,
+            )
+            if self.report_clearance
             else None
         )
         self._movable_columns = len(self.scene.obstacles) + torch.arange(len(self._movable_names))
@@ -358,6 +389,11 @@ class TransportEnv(EnvBase):
             agents_obs["ranges"] = Bounded(
                 0.0, self.range_cutoff, (B, n, self.range_rays), device=dev
             )
+        if self.report_clearance:
+            agents_obs["clearance"] = Bounded(
+                -math.inf, self.clearance_cutoff, (B, n, 1), device=dev
+            )
+            payload_obs["clearance"] = Bounded(-math.inf, self.clearance_cutoff, (B, 1), device=dev)
         if self.contact_positions:
             rods = len(self._payload_points)
             agents_obs["contact_position"] = Unbounded((B, n, 4, 2), device=dev)
@@ -455,10 +491,9 @@ class TransportEnv(EnvBase):
             self._expanded("geom_quat")[rows, geoms] = quat
         if layout.destination is not None:
             self._destination[ids] = layout.destination.to(torch.float32)
-        if self.range_finders is not None:
-            self.range_finders.place(
-                ids, self._movable_columns, layout.centre, layout.half_size, layout.yaw
-            )
+        self._obstacles.place(
+            ids, self._movable_columns, layout.centre, layout.half_size, layout.yaw
+        )
 
     def _expanded(self, field: str) -> torch.Tensor:
         """The per-simulation values of a model field, as a live tensor (expanded once)."""
@@ -645,6 +680,12 @@ class TransportEnv(EnvBase):
                 done=false.clone(),
                 physics_failure=false.clone(),
             )
+        if self.clearance is not None:
+            robots_clear, payload_clear = self.clearance(
+                position, yaw.squeeze(-1), payload_position, payload[:, 2]
+            )
+            agents["clearance"] = robots_clear.unsqueeze(-1)
+            out["payload"]["clearance"] = payload_clear.unsqueeze(-1)
         if self.contact_positions:
             robots_xy = self._contact_xy[:, : 4 * n].reshape(B, n, 4, 2).clone()
             agents["contact_position"] = robots_xy

@@ -76,7 +76,9 @@ def build_env(
 ) -> TransformedEnv:
     """The training env: :func:`make_env` on :func:`build_scene` (the scene or its family),
     with the config's team (:data:`~torchrl_collab.envs.TEAMS`) and the robots'
-    :func:`sensing_kwargs`, with the cost penalty if the method is reward-only."""
+    :func:`sensing_kwargs`, with the cost penalty if the method is reward-only and the
+    clearance cost if ``clearance_margin`` is set (training only: the evaluation builds
+    its own env, without it)."""
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
     extra = {}
     if config.tracking == "legged":  # planar bases that follow commands as the Go2 does
@@ -87,6 +89,8 @@ def build_env(
         num_envs=num_envs or config.num_envs,
         seed=config.seed if seed is None else seed,
         cost_penalty=penalty,
+        clearance_margin=config.clearance_margin or None,
+        clearance_weight=config.clearance_weight,
         num_threads=config.num_threads or None,
         robot=config.robot,
         **sensing_kwargs(config),

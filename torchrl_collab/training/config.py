@@ -219,6 +219,17 @@ class TrainConfig:
         default=1.0,
         metadata={"help": "coefficient of the cost folded into the reward (happo, mappo)"},
     )
+    clearance_margin: float = field(
+        default=0.0,
+        metadata={
+            "help": "training only: a robot or the payload within this distance (m) of an "
+            "obstacle at the end of a step costs --clearance-weight (a safety margin, not "
+            "one of the paper's terms; the evaluation counts contacts only); 0: off"
+        },
+    )
+    clearance_weight: float = field(
+        default=1.0, metadata={"help": "w_k: cost of one team part within the margin, per step"}
+    )
 
     # optimisation (HARL's defaults where they exist)
     actor_lr: float = 5e-4
@@ -291,6 +302,8 @@ class TrainConfig:
             "lagrangian_max_step",
             "cost_penalty",
             "num_threads",
+            "clearance_margin",
+            "clearance_weight",
         )
         for name in non_negative:
             if not getattr(self, name) >= 0:
