@@ -3,8 +3,13 @@
 ``--robot go2`` measures the legged team the same way: the env runs the trot controller
 (one torch evaluation of every leg every 10 ms, in chunks of ``mujoco.batch`` steps), the
 raw loop steps the same model and substeps in one call per env step with the joint
-targets held, so the ratio is what the controller's Python and the env cost on top of
-the physics.
+targets held (robots standing). Standing is cheaper physics than walking (steady
+contacts), so a second baseline *replays* each env round's physics: a raw batch starts
+from the state that round started from and is given, every inner tick, the joint targets
+the trot wrote then (recorded during the round), stepping ``decimation`` substeps per tick
+with no controller or env Python; ``make_env / replay`` is what the controller's and the
+env's Python (and recording every substep's sensors) cost on top of the same walking
+physics. Envs that the round reset are not reset in the replay.
 
 Both loops step the very same compiled model (``env.mj_model``) with the same
 ``frame_skip``, number of simulations and threads, with random actions; the
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import statistics
 import subprocess
@@ -35,6 +41,20 @@ import sys
 import time
 
 VMAS_REFERENCE = {300: 2500.0, 3000: 7000.0}
+
+
+def replay_ticks(batch, state, ticks, decimation: int, substeps: int) -> None:
+    """Step ``batch`` from ``state`` through ``substeps`` physics steps, writing the joint
+    targets ``ticks[i]`` (``[num_envs, nu]``) before each inner tick of ``decimation``
+    substeps: the physics an env round ran, without its controller or env Python."""
+    batch.state[:] = state
+    batch.forward()
+    ctrl, left = batch.bind("ctrl"), substeps
+    for targets in ticks:
+        ctrl[:] = targets
+        k = min(decimation, left)
+        batch.step(nstep=k)
+        left -= k
 
 
 def measure(
@@ -76,6 +96,22 @@ def measure(
     legged = robot != "planar"
     if legged:
         ctrl[:] = base.batch.bind("ctrl")  # the stance targets, held
+        # the replay baseline: the joint targets the trot wrote at each tick of the last env
+        # round, and the state that round started from
+        controller, ticks = base.controller, []
+        trot = controller.joint_targets
+
+        def recording_joint_targets():
+            targets = trot()
+            ticks.append(targets.reshape(num_envs, -1).numpy().copy())
+            return targets
+
+        controller.joint_targets = recording_joint_targets  # an instance attribute: this run only
+        # every round a whole number of inner ticks, so that each starts at a tick
+        per = controller.decimation // math.gcd(controller.decimation, base.frame_skip)
+        steps = -(-steps // per) * per
+        replay = mujoco.batch.Batch(base.mj_model, num_envs, nthread=threads)
+        last_round: dict = {}
 
     def raw_round() -> float:
         start = time.perf_counter()
@@ -85,19 +121,38 @@ def measure(
             raw.step(nstep=base.frame_skip)
         return steps * num_envs / (time.perf_counter() - start)
 
+    def replay_round() -> float:
+        start = time.perf_counter()
+        replay_ticks(
+            replay,
+            last_round["state"],
+            last_round["ticks"],
+            controller.decimation,
+            steps * base.frame_skip,
+        )
+        return steps * num_envs / (time.perf_counter() - start)
+
     def env_round() -> float:
         nonlocal td
+        if legged:
+            ticks.clear()
+            state = base.batch.state.copy()
         start = time.perf_counter()
         for _ in range(steps):
             td.set(("agents", "action"), spec.rand())
             _, td = env.step_and_maybe_reset(td)
-        return steps * num_envs / (time.perf_counter() - start)
+        rate = steps * num_envs / (time.perf_counter() - start)
+        if legged:
+            last_round.update(state=state, ticks=list(ticks))
+        return rate
 
     raw_round(), env_round()  # warm up
-    raw_rates, env_rates = [], []
+    raw_rates, env_rates, replay_rates = [], [], []
     for _ in range(rounds):
         raw_rates.append(raw_round())
         env_rates.append(env_round())
+        if legged:
+            replay_rates.append(replay_round())
     raw_rate, env_rate = statistics.median(raw_rates), statistics.median(env_rates)
     return {
         "num_envs": num_envs,
@@ -108,6 +163,9 @@ def measure(
         "raw_steps_per_s": raw_rate,
         "env_steps_per_s": env_rate,
         "ratio": env_rate / raw_rate,
+        # legged: the same walking physics without the controller's and the env's Python
+        "replay_steps_per_s": statistics.median(replay_rates) if replay_rates else None,
+        "ratio_to_replay": env_rate / statistics.median(replay_rates) if replay_rates else None,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -192,6 +250,11 @@ def main() -> None:
             f"{r['num_envs']:>6} {r['raw_steps_per_s']:>13.0f} {r['env_steps_per_s']:>11.0f} "
             f"{r['ratio']:>6.2f} {vs:>7} {r['peak_rss_mib']:>13.0f}"
         )
+        if r["replay_steps_per_s"]:
+            print(
+                f"{'':>6} replayed walking physics {r['replay_steps_per_s']:.0f}/s, "
+                f"make_env / replay {r['ratio_to_replay']:.2f}"
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

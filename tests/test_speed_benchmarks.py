@@ -1,6 +1,7 @@
 """benchmarks/time_to_solve.py: what it times and what it records, on a stand-in recipe."""
 
 import json
+from pathlib import Path
 
 STAND_IN = """
 import argparse, json, pathlib, time
@@ -33,3 +34,39 @@ def test_time_to_solve_times_the_printed_row_and_records_the_command(tmp_path, l
     assert not tts.solved({**row, "collision_rate": 1.0})
     assert not tts.solved({**row, "straightness": 0.85})
     assert json.loads(json.dumps(row)) == row  # a JSON row
+
+
+def test_env_throughput_replay_runs_the_env_rounds_physics_again():
+    """The legged baseline replays the trot's recorded targets: the same trajectory exactly."""
+    import importlib.util
+
+    import mujoco.batch
+    import numpy as np
+    import torch
+
+    from torchrl_collab.envs import make_env
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "env_throughput.py"
+    spec = importlib.util.spec_from_file_location("env_throughput", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    env = make_env("gate", num_envs=3, seed=0, num_threads=1, robot="go2")
+    base, ticks = env.base_env, []
+    td = env.reset()
+    trot = base.controller.joint_targets
+
+    def recording():
+        targets = trot()
+        ticks.append(targets.reshape(3, -1).numpy().copy())
+        return targets
+
+    base.controller.joint_targets = recording
+    state = base.batch.state.copy()
+    for _ in range(2):
+        td.set(("agents", "action"), torch.full((3, 2, 3), 0.3))
+        td = env.step(td)["next"]
+    replay = mujoco.batch.Batch(base.mj_model, 3, nthread=1)
+    bench.replay_ticks(replay, state, ticks, base.controller.decimation, 2 * base.frame_skip)
+    assert len(ticks) == 35  # 70 substeps, a tick every 2
+    assert np.array_equal(replay.bind("qpos"), base.batch.bind("qpos"))
