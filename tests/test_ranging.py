@@ -73,7 +73,7 @@ def test_place_moves_some_envs_obstacles():
         labels=("tree",),
     )
     rays = PlanarRangeFinders(1, 5.0, two)
-    rays.place(torch.tensor([1]), torch.tensor([0]), torch.tensor([[[3.0, 0.0]]]))
+    two.place(torch.tensor([1]), torch.tensor([0]), torch.tensor([[[3.0, 0.0]]]))  # read live
     readings = rays(torch.zeros(2, 1, 2), torch.zeros(2, 1))
     assert readings.flatten().tolist() == pytest.approx([1.5, 2.5])
 

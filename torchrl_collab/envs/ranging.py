@@ -37,15 +37,16 @@ class PlanarRangeFinders:
     """``num_rays`` horizontal range finders per robot, evenly spread around its heading.
 
     ``obstacles`` holds every env's obstacles (``B`` envs, ``K`` of them);
-    :meth:`place` rewrites some envs' rows when a layout is redrawn, and calling the
-    object casts the rays of every robot of every env in one batched pass.
+    :meth:`ObstacleGeometry.place` on it rewrites some envs' rows when a layout is
+    redrawn, and calling the object casts the rays of every robot of every env in one
+    batched pass.
 
     Args:
         num_rays: rays per robot (``>= 1``); ray ``r`` points ``2 pi r / num_rays``
             from the robot's heading (counter-clockwise), so ray 0 looks ahead.
         cutoff: longest reading, in m (``> 0``): a ray that meets nothing closer reads it.
         obstacles: the obstacles of every env (:class:`ObstacleGeometry`), read live:
-            :meth:`place` moves them in that object.
+            :meth:`ObstacleGeometry.place` on that object moves them.
 
     Examples:
         >>> import torch
@@ -66,23 +67,11 @@ class PlanarRangeFinders:
             raise ValueError(f"cutoff must be > 0, got {cutoff!r}")
         self.num_rays, self.cutoff = num_rays, float(cutoff)
         self.angles = torch.arange(num_rays, dtype=torch.float32) * (2 * math.pi / num_rays)
-        # read live, not copied: place() moves them, and the env shares one geometry
+        # read live, not copied: its place() moves them, and the env shares one geometry
         # (ObstacleGeometry.live_copy) between its range finders and its clearance
         self.obstacles = obstacles
         self._circles = obstacles.cylinder.nonzero().squeeze(-1)
         self._boxes = (~obstacles.cylinder).nonzero().squeeze(-1)
-
-    def place(
-        self,
-        ids: torch.Tensor,
-        columns: torch.Tensor,
-        centre: torch.Tensor,
-        half_size: torch.Tensor | None = None,
-        yaw: torch.Tensor | None = None,
-    ) -> None:
-        """Move obstacles ``columns`` ``[M]`` of envs ``ids`` ``[k]``
-        (:meth:`ObstacleGeometry.place`)."""
-        self.obstacles.place(ids, columns, centre, half_size, yaw)
 
     def __call__(
         self, origin: torch.Tensor, heading: torch.Tensor, envs: torch.Tensor | None = None
