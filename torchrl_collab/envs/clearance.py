@@ -102,6 +102,8 @@ class TeamClearance:
         self._half = torch.cat([half_extents, rod_half])  # [P, 2]
         self._reach = self._half.norm(dim=-1)  # centre to corner
         self._grow = torch.cat([torch.zeros(self.n_robots), torch.full((self.n_rods,), rod_radius)])
+        # a box pair is computed exactly only if it may read under the cutoff
+        self._near = self.cutoff + float(rod_radius if self.n_rods else 0.0)
         self._boxes = (~obstacles.cylinder).nonzero().squeeze(-1)
         self._circles = obstacles.cylinder.nonzero().squeeze(-1)
 
@@ -136,7 +138,7 @@ class TeamClearance:
                     geometry.centre[:, boxes],
                     geometry.yaw[:, boxes],
                     geometry.half_size[:, boxes],
-                    self.cutoff + self._grow.max().item(),
+                    self._near,
                 ),
             )
         if len(self._circles):
@@ -149,9 +151,6 @@ class TeamClearance:
         if not self.n_rods:
             return robots, torch.full(robots.shape[:1], self.cutoff)
         return robots, clearance[:, self.n_robots :].amin(-1)
-
-
-_CORNERS = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 
 
 def _rotate(v: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
