@@ -121,8 +121,17 @@ def harl_nearest(task: str, method: str, steps: int) -> tuple[int, float] | None
     return nearest, float(curve[nearest])
 
 
-def build(method: str, env, tuned: dict, *, seed: int, hidden=(128, 128, 128)):
+#: The actors' standard deviation: HARL's ``0.5 sigmoid(p)`` from ``p = 1`` (its
+#: ``std_x_coef = 1``, ``std_y_coef = 0.5``), or the library's default free ``exp(p)`` from 0.5.
+STD_PARAMETRISATIONS = {
+    "harl": dict(init_scale=0.5 / (1 + math.exp(-1.0)), max_scale=0.5),
+    "free": dict(init_scale=0.5, max_scale=None),
+}
+
+
+def build(method: str, env, tuned: dict, *, seed: int, hidden=(128, 128, 128), std: str = "harl"):
     """The policy and update of ``method`` with HARL's hyperparameters."""
+    scale = STD_PARAMETRISATIONS[std]
     common = dict(
         lr=5e-4,
         num_epochs=tuned["epochs"],
@@ -135,7 +144,7 @@ def build(method: str, env, tuned: dict, *, seed: int, hidden=(128, 128, 128)):
         seed=seed,
     )
     if method == "happo":
-        policy = make_agent_actors(env, group="agents", num_cells=hidden, init_scale=0.5)
+        policy = make_agent_actors(env, group="agents", num_cells=hidden, **scale)
         update = SequentialHAPPOUpdate(
             policy,
             make_critic(env, num_cells=hidden),
@@ -145,7 +154,7 @@ def build(method: str, env, tuned: dict, *, seed: int, hidden=(128, 128, 128)):
             **common,
         )
         return policy, update
-    actor, critic = make_mappo_modules(env, group="agents", num_cells=hidden, init_scale=0.5)
+    actor, critic = make_mappo_modules(env, group="agents", num_cells=hidden, **scale)
     return actor, MAPPOUpdate(actor, critic, group="agents", **common)
 
 
@@ -177,7 +186,7 @@ def train(task: str, method: str, args) -> dict:
         backend=args.backend,
         observation="state",
     )
-    policy, update = build(method, env, tuned, seed=args.seed)
+    policy, update = build(method, env, tuned, seed=args.seed, std=args.std)
     collector = Collector(
         env,
         policy,
@@ -220,6 +229,7 @@ def train(task: str, method: str, args) -> dict:
         "harl_nearest": harl_nearest(task, method, frames),
         "train_s": round(train_s, 1),
         "hyperparameters": tuned,
+        "std": args.std,
         "curve": curve,
     }
 
@@ -259,6 +269,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--eval-steps", type=int, default=1000, help="MaMuJoCo's episode limit")
     parser.add_argument("--backend", default="batched", choices=BACKENDS)
+    parser.add_argument(
+        "--std",
+        default="harl",
+        choices=tuple(STD_PARAMETRISATIONS),
+        help="the actors' std: HARL's bounded 0.5 sigmoid(p), or a free exp(p) from 0.5",
+    )
     parser.add_argument("--num-threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/mamujoco_harl.json")

@@ -77,6 +77,8 @@ from torchrl.envs import (
 )
 from torchrl.envs.libs.vmas import VmasEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from vmas.scenarios import joint_passage
+from vmas.simulator.utils import LINE_MIN_DIST
 
 from torchrl_collab.modules import make_agent_actors, make_critic
 from torchrl_collab.objectives import SequentialHAPPOUpdate
@@ -121,15 +123,132 @@ class CollisionPenaltyAsCost(Transform):
         return spec
 
 
-def make_vmas_env(*, num_envs: int, max_steps: int, seed: int) -> TransformedEnv:
-    """``joint_passage`` with a collision cost and a ``"state"`` for the critics."""
+def _point_segment(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> tuple:
+    """Distance from points ``p`` to segments ``ab`` (all ``[..., 2]``) and the closest points."""
+    ab = b - a
+    t = ((p - a) * ab).sum(-1, keepdim=True) / (ab * ab).sum(-1, keepdim=True).clamp_min(1e-12)
+    closest = a + t.clamp(0.0, 1.0) * ab
+    return (p - closest).norm(dim=-1), closest
+
+
+def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def _segment_segment(a1, a2, b1, b2) -> torch.Tensor:
+    """Distance between segments ``a1a2`` and ``b1b2``: 0 where they cross, else the least of
+    the four endpoint-to-segment distances."""
+    r, s, qp = a2 - a1, b2 - b1, b1 - a1
+    denom = _cross(r, s)
+    t, u = _cross(qp, s) / denom, _cross(qp, r) / denom
+    crossing = (denom != 0) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    ends = torch.stack(
+        [
+            _point_segment(a1, b1, b2)[0],
+            _point_segment(a2, b1, b2)[0],
+            _point_segment(b1, a1, a2)[0],
+            _point_segment(b2, a1, a2)[0],
+        ]
+    ).amin(0)
+    return torch.where(crossing, torch.zeros_like(ends), ends)
+
+
+class JointPassage(joint_passage.Scenario):
+    """VMAS's ``joint_passage``, its contact count computed in one batched pass.
+
+    VMAS's reward counts the contacts pair by pair (each sphere, the rod, against
+    13 wall boxes and the 4 arena walls: 64 distance calls a step, about 40 % of
+    the env's step at 400 envs). This subclass runs VMAS's own reward with the
+    obstacle lists emptied for the call (its position and rotation shaping do not
+    read them), then adds ``collision_reward`` times the count of the same pairs
+    whose VMAS distance is ``<= min_collision_distance``, as VMAS would:
+
+    - a sphere (radius ``r``) and a box: in contact when its centre is nearer the box
+      centre than the box boundary point nearest it is (VMAS's overlap test), or
+      when its distance ``d`` to the boundary has ``d - LINE_MIN_DIST - r <= 0.005``;
+    - a sphere and a wall segment: ``d - LINE_MIN_DIST - r <= 0.005``;
+    - the rod and a box: the least segment-to-side distance ``- LINE_MIN_DIST <= 0.005``.
+
+    ``tests/test_examples.py`` checks the count against VMAS's own pair-by-pair reward.
+    """
+
+    def reward(self, agent):
+        if agent is not self.world.agents[0]:
+            return super().reward(agent)  # VMAS computes the team reward once, for agent 0
+        passages, walls = self.passages, self.walls
+        self.passages, self.walls = self.non_collide_passages, []
+        try:
+            super().reward(agent)
+        finally:
+            self.passages, self.walls = passages, walls
+        self.collision_rew[:] = self.collision_reward * self.contact_count()
+        self.rew = self.rew + self.collision_rew
+        return self.rew
+
+    def contact_count(self) -> torch.Tensor:
+        """``[batch]``: the (entity, obstacle) pairs in contact, VMAS's collision test."""
+        boxes = self.collide_passages
+        centre = torch.stack([b.state.pos for b in boxes], 1)  # [B, K, 2]
+        angle = torch.stack([b.state.rot for b in boxes], 1)  # [B, K, 1]
+        along = torch.cat([angle.cos(), angle.sin()], -1)
+        across = torch.stack([-along[..., 1], along[..., 0]], -1)
+        half_l = torch.tensor([b.shape.length / 2 for b in boxes]).view(1, -1, 1)
+        half_w = torch.tensor([b.shape.width / 2 for b in boxes]).view(1, -1, 1)
+        corners = [centre + i * half_l * along + j * half_w * across for i, j in _CORNERS]
+        sides_a = torch.stack(corners, 2)  # [B, K, 4, 2], each side from corner k to k + 1
+        sides_b = sides_a.roll(-1, dims=2)
+
+        spheres = [*self.world.agents] + ([self.mass] if self.asym_package else [])
+        point = torch.stack([e.state.pos for e in spheres], 1)  # [B, E, 2]
+        radius = torch.tensor([e.shape.radius for e in spheres]).view(1, -1)
+        p = point[:, :, None, None]  # [B, E, 1, 1, 2]
+        dist, closest = _point_segment(p, sides_a[:, None], sides_b[:, None])  # [B, E, K, 4]
+        nearest = dist.argmin(-1, keepdim=True)
+        d_boundary = dist.gather(-1, nearest).squeeze(-1)  # [B, E, K]
+        on_boundary = closest.gather(-2, nearest[..., None].expand(*nearest.shape, 2)).squeeze(-2)
+        c = centre[:, None]
+        inside = (point[:, :, None] - c).norm(dim=-1) < (c - on_boundary).norm(dim=-1)
+        slack = LINE_MIN_DIST + self.min_collision_distance
+        box_hits = inside | (d_boundary - radius[..., None] <= slack)
+
+        ends = []
+        for wall in self.walls:  # VMAS lines: a centre, an angle, a length
+            half = (
+                torch.cat([wall.state.rot.cos(), wall.state.rot.sin()], -1) * wall.shape.length / 2
+            )
+            ends.append((wall.state.pos - half, wall.state.pos + half))
+        wa = torch.stack([a for a, _ in ends], 1)[:, None]  # [B, 1, 4, 2]
+        wb = torch.stack([b for _, b in ends], 1)[:, None]
+        d_wall = _point_segment(point[:, :, None], wa, wb)[0]  # [B, E, 4]
+        wall_hits = d_wall - radius[..., None] <= slack
+
+        rod = self.joint.landmark
+        half = torch.cat([rod.state.rot.cos(), rod.state.rot.sin()], -1) * rod.shape.length / 2
+        r1, r2 = (rod.state.pos - half)[:, None, None], (rod.state.pos + half)[:, None, None]
+        d_rod = _segment_segment(r1, r2, sides_a, sides_b).amin(-1)  # [B, K]
+        rod_hits = d_rod <= slack
+        return (box_hits.sum((1, 2)) + wall_hits.sum((1, 2)) + rod_hits.sum(1)).to(
+            self.collision_rew.dtype
+        )
+
+
+#: the corners of a box in order around it, in (along, across) half-extent units
+_CORNERS = ((1, 1), (-1, 1), (-1, -1), (1, -1))
+
+
+def make_vmas_env(*, num_envs: int, max_steps: int, seed: int, **scenario_kwargs) -> TransformedEnv:
+    """``joint_passage`` with a collision cost and a ``"state"`` for the critics.
+
+    ``scenario_kwargs`` go to VMAS's scenario (``observe_joint_angle``, ...).
+    """
     # collision_reward: the per-contact penalty VMAS computes (0 by default: none)
     base = VmasEnv(
-        "joint_passage",
+        JointPassage(),
         num_envs=num_envs,
         continuous_actions=True,
         seed=seed,
         collision_reward=-1.0,
+        **scenario_kwargs,
     )
     group = next(iter(base.group_map))  # VMAS names its group "agents"
     bound = base.full_action_spec[group, "action"].space.high.max().item()
@@ -173,6 +292,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--minibatches", type=int, default=4, help="actor minibatches per epoch")
     parser.add_argument("--hidden", type=int, nargs="+", default=[128, 128])
+    parser.add_argument("--gamma", type=float, default=0.99)
+    parser.add_argument("--gae-lambda", type=float, default=0.95)
+    parser.add_argument("--actor-lr", type=float, default=5e-4)
+    parser.add_argument("--critic-lr", type=float, default=5e-4)
+    parser.add_argument("--entropy-coeff", type=float, default=0.01)
+    parser.add_argument("--observe-joint-angle", action="store_true")
     # the multiplier: the recipes' alpha and cap (TrainConfig's), a wider step bound for a
     # run of 15 iterations (see the module docstring)
     parser.add_argument("--lagrangian-lr", type=float, default=3.0, help="alpha")
@@ -193,9 +318,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def evaluate_vmas(policy, *, group: str, episodes: int, max_steps: int, seed: int) -> dict:
+def evaluate_vmas(
+    policy, *, group: str, episodes: int, max_steps: int, seed: int, **scenario_kwargs
+) -> dict:
     """One deterministic episode in each of ``episodes`` envs: the team's rates and sums."""
-    env = make_vmas_env(num_envs=episodes, max_steps=max_steps, seed=seed)
+    env = make_vmas_env(num_envs=episodes, max_steps=max_steps, seed=seed, **scenario_kwargs)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(max_steps, policy, break_when_any_done=False)
     nxt = rollout["next"]
@@ -232,13 +359,21 @@ def main(argv=None):
         epochs=args.epochs,
         minibatches=args.minibatches,
         hidden=tuple(args.hidden),
+        gamma=args.gamma,
+        gae_lambda=args.gae_lambda,
+        actor_lr=args.actor_lr,
+        critic_lr=args.critic_lr,
+        entropy_coeff=args.entropy_coeff,
         lagrangian_lr=args.lagrangian_lr,
         lagrangian_init=args.lagrangian_init,
         lagrangian_max=args.lagrangian_max,
         lagrangian_max_step=args.lagrangian_max_step,
     )
 
-    env = make_vmas_env(num_envs=config.num_envs, max_steps=args.max_steps, seed=config.seed)
+    scenario = dict(observe_joint_angle=args.observe_joint_angle)
+    env = make_vmas_env(
+        num_envs=config.num_envs, max_steps=args.max_steps, seed=config.seed, **scenario
+    )
     group = next(iter(env.base_env.group_map))
     # The library's modules, on VMAS's group: one actor per agent, critics on "state".
     policy = make_agent_actors(
@@ -288,6 +423,7 @@ def main(argv=None):
             episodes=config.eval_trials,
             max_steps=args.max_steps,
             seed=config.evaluation_seed,
+            **scenario,
         ),
     )
     trainer = Trainer(config, env, policy, update, allocator=allocator, env_adapter=adapter)

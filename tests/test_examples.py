@@ -120,6 +120,42 @@ def test_collision_penalty_becomes_a_cost(load_example):
     )
 
 
+def test_joint_passage_counts_the_contacts_vmas_counts(load_example):
+    vmas = pytest.importorskip("vmas", reason="the VMAS example needs `pip install vmas`")
+    from vmas.scenarios import joint_passage
+
+    other = load_example("other_env")
+    n, g = 1024, torch.Generator().manual_seed(0)
+
+    def uniform(lo, hi, *shape):
+        return lo + (hi - lo) * torch.rand(*shape, generator=g)
+
+    # states across the wall's boxes, its gap and the arena's edges (the entities placed
+    # independently: the count reads positions only)
+    state = {
+        "agent_0": torch.stack([uniform(-1.05, 1.05, n), uniform(-0.3, 0.3, n)], -1),
+        "agent_1": torch.stack([uniform(-0.3, 0.3, n), uniform(-1.05, 1.05, n)], -1),
+        "mass": torch.stack([uniform(-0.3, 0.3, n), uniform(-0.2, 0.2, n)], -1),
+        "rod": torch.stack([uniform(-0.4, 0.4, n), uniform(-0.3, 0.3, n)], -1),
+        "rod_angle": uniform(-3.2, 3.2, n, 1),
+    }
+    rewards, penalties = [], []
+    for scenario in (joint_passage.Scenario(), other.JointPassage()):
+        env = vmas.make_env(scenario, num_envs=n, seed=0, collision_reward=-1.0)
+        env.step([torch.zeros(n, 2), torch.zeros(n, 2)])  # the energy term reads an action
+        scenario.world.agents[0].set_pos(state["agent_0"], batch_index=None)
+        scenario.world.agents[1].set_pos(state["agent_1"], batch_index=None)
+        scenario.mass.set_pos(state["mass"], batch_index=None)
+        scenario.joint.landmark.set_pos(state["rod"], batch_index=None)
+        scenario.joint.landmark.set_rot(state["rod_angle"], batch_index=None)
+        rewards.append(scenario.reward(scenario.world.agents[0]).clone())
+        penalties.append(scenario.collision_rew.clone())
+    vmas_penalty, batched_penalty = penalties
+    assert (vmas_penalty < -1).float().mean() > 0.3  # many states touch several obstacles
+    torch.testing.assert_close(batched_penalty, vmas_penalty, rtol=0, atol=0)
+    torch.testing.assert_close(rewards[1], rewards[0], rtol=0, atol=0)  # shaping untouched
+
+
 def test_other_env_vmas(tmp_path, load_example, read_json):
     pytest.importorskip("vmas", reason="the VMAS example needs `pip install vmas`")
     result, history = load_example("other_env").main(["--smoke", "--run-dir", str(tmp_path)])

@@ -1,5 +1,7 @@
 """Actor / critic builders, the joint policy, one update on a rollout of a mock team env."""
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -270,3 +272,35 @@ def test_row_chunks_in_place_activations_change_no_bit(activation, monkeypatch):
     (out, grads), (reference, reference_grads) = results
     assert torch.equal(out, reference)
     assert all(torch.equal(g, h) for g, h in zip(grads, reference_grads, strict=True))
+
+
+def test_bounded_scale_starts_at_init_scale_and_never_passes_max_scale():
+    actor = make_actor(4, 3, max_scale=0.5, init_scale=0.5 / (1 + math.exp(-1.0)))
+    td = actor(TensorDict({"observation": torch.randn(6, 4)}, [6]))
+    # HARL's initial std: 0.5 sigmoid(1) on every action dimension, for every row
+    torch.testing.assert_close(
+        td["scale"], torch.full((6, 3), 0.5 * torch.sigmoid(torch.tensor(1.0)).item())
+    )
+    scale_module = actor.module[0].module[1]
+    with torch.no_grad():  # a parameter driven far up (an entropy bonus's pull) saturates
+        scale_module.state_independent_scale.fill_(50.0)
+    td = actor(TensorDict({"observation": torch.randn(6, 4)}, [6]))
+    assert torch.all(td["scale"] <= 0.5) and torch.all(td["scale"] > 0.499)
+    # unbounded by default: exp(p) from init_scale
+    free = make_actor(4, 3, init_scale=0.5)
+    torch.testing.assert_close(
+        free(TensorDict({"observation": torch.randn(2, 4)}, [2]))["scale"], torch.full((2, 3), 0.5)
+    )
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(max_scale=0.5, init_scale=0.5), "init_scale must be < max_scale"),
+        (dict(max_scale=0.0), "max_scale must be a finite number > 0"),
+        (dict(max_scale=float("inf")), "max_scale must be a finite number > 0"),
+    ],
+)
+def test_bounded_scale_rejects_bad_bounds(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_actor(4, 3, **kwargs)

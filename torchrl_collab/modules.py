@@ -28,7 +28,12 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
-from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictModuleBase
+from tensordict.nn import (
+    AddStateIndependentNormalScale,
+    TensorDictModule,
+    TensorDictModuleBase,
+    add_custom_mapping,
+)
 from torch import nn
 from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor
 
@@ -240,6 +245,26 @@ def make_mlp(
     return mlp
 
 
+def bounded_scale_mapping(max_scale: float) -> str:
+    """The name of the mapping ``p -> max_scale * sigmoid(p)``, registered with tensordict.
+
+    HARL's Gaussian actors bound their standard deviation this way
+    (``sigmoid(log_std / std_x_coef) * std_y_coef``, ``std_x_coef = 1``), so
+    that an entropy bonus cannot grow it past ``max_scale``. The name can be
+    given as ``scale_mapping`` to any tensordict / TorchRL module that takes one.
+
+    Example:
+        >>> from tensordict.nn import mappings
+        >>> mappings(bounded_scale_mapping(0.5))(torch.tensor([0.0, 100.0]))
+        tensor([0.2500, 0.5000])
+    """
+    if not max_scale > 0 or not math.isfinite(max_scale):
+        raise ValueError(f"max_scale must be a finite number > 0, got {max_scale!r}.")
+    name = f"torchrl_collab_bounded_sigmoid_{max_scale!r}"
+    add_custom_mapping(name, lambda p: max_scale * torch.sigmoid(p))
+    return name
+
+
 def make_actor(
     observation_dim: int,
     action_dim: int,
@@ -248,6 +273,7 @@ def make_actor(
     activation_class: type[nn.Module] = nn.ReLU,
     input_norm: bool = True,
     init_scale: float = 0.5,
+    max_scale: float | None = None,
     observation_key: NestedKey = OBSERVATION_KEY,
     action_key: NestedKey = ACTION_KEY,
 ) -> ProbabilisticActor:
@@ -259,6 +285,11 @@ def make_actor(
     :class:`~torchrl.modules.IndependentNormal` (the env clips actions, as in
     HARL), so log-probabilities and entropies are exact.
 
+    The standard deviation starts at ``init_scale``: ``exp(p)`` of a free
+    parameter ``p``, or with ``max_scale`` HARL's bounded
+    ``max_scale * sigmoid(p)`` (:func:`bounded_scale_mapping`; HARL's
+    MaMuJoCo actors: ``max_scale = 0.5``, ``init_scale = 0.5 sigmoid(1) = 0.366``).
+
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -269,6 +300,13 @@ def make_actor(
     """
     if init_scale <= 0:
         raise ValueError(f"init_scale must be > 0, got {init_scale}.")
+    if max_scale is None:
+        scale_mapping, init_value = "exp", math.log(init_scale)
+    else:
+        scale_mapping = bounded_scale_mapping(max_scale)  # checks max_scale
+        if not init_scale < max_scale:
+            raise ValueError(f"init_scale must be < max_scale={max_scale}, got {init_scale}.")
+        init_value = math.log(init_scale / (max_scale - init_scale))  # inverts the sigmoid
     net = nn.Sequential(
         make_mlp(
             observation_dim,
@@ -278,7 +316,7 @@ def make_actor(
             input_norm=input_norm,
         ),
         AddStateIndependentNormalScale(
-            action_dim, scale_mapping="exp", init_value=math.log(init_scale)
+            action_dim, scale_mapping=scale_mapping, init_value=init_value
         ),
     )
     action_key = unravel_key(action_key)
@@ -406,6 +444,7 @@ def make_agent_actors(
     activation_class: type[nn.Module] = nn.ReLU,
     input_norm: bool = True,
     init_scale: float = 0.5,
+    max_scale: float | None = None,
 ) -> MultiAgentPolicy:
     """Independent per-agent actors built from an env's (or given) specs.
 
@@ -422,7 +461,8 @@ def make_agent_actors(
 
     Keyword Args:
         group: the stacked group key, or one group key per agent.
-        num_cells, activation_class, input_norm, init_scale: see :func:`make_actor`.
+        num_cells, activation_class, input_norm, init_scale, max_scale: see
+            :func:`make_actor`.
 
     Returns:
         a :class:`MultiAgentPolicy`; ``.actors[i]`` is agent ``i``'s actor.
@@ -447,6 +487,7 @@ def make_agent_actors(
         activation_class=activation_class,
         input_norm=input_norm,
         init_scale=init_scale,
+        max_scale=max_scale,
     )
     stacked = isinstance(group, (str, tuple))
     groups = [group] if stacked else list(group)
@@ -536,6 +577,7 @@ def make_shared_actor(
     activation_class: type[nn.Module] = nn.ReLU,
     input_norm: bool = True,
     init_scale: float = 0.5,
+    max_scale: float | None = None,
 ) -> ProbabilisticActor:
     """One actor whose parameters every agent of a stacked group shares (MAPPO).
 
@@ -562,6 +604,7 @@ def make_shared_actor(
         activation_class=activation_class,
         input_norm=input_norm,
         init_scale=init_scale,
+        max_scale=max_scale,
         observation_key=(*gk, OBSERVATION_KEY),
         action_key=(*gk, ACTION_KEY),
     )

@@ -31,6 +31,7 @@ def make_mappo_modules(
     num_cells: Sequence[int] = (128, 128),
     activation_class: type[nn.Module] = nn.ReLU,
     init_scale: float = 0.5,
+    max_scale: float | None = None,
 ) -> tuple[ProbabilisticTensorDictSequential, TensorDictModule]:
     """A shared-parameter actor and a per-agent-broadcast centralised critic, for MAPPOUpdate.
 
@@ -39,7 +40,8 @@ def make_mappo_modules(
     critic is ``V(state)`` written at ``(group, "state_value")``
     ``[*B, n_agents, 1]``, the layout :class:`~torchrl.objectives.multiagent.MAPPOLoss`
     and :class:`~torchrl.objectives.value.MultiAgentGAE` expect. ``init_scale`` is the
-    actor's initial standard deviation, as in :func:`~torchrl_collab.modules.make_actor`.
+    actor's initial standard deviation and ``max_scale`` its bound (None: unbounded), as in
+    :func:`~torchrl_collab.modules.make_actor`.
     """
     if env is not None:
         observation_spec = _unbatched(env, "full_observation_spec")
@@ -58,6 +60,7 @@ def make_mappo_modules(
         num_cells=num_cells,
         activation_class=activation_class,
         init_scale=init_scale,
+        max_scale=max_scale,
     )
     critic = make_critic(
         state_dim=state_dim,
