@@ -65,7 +65,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Unbounded
+from torchrl.data import Categorical, Unbounded
 from torchrl.envs import (
     ClipTransform,
     Compose,
@@ -121,6 +121,49 @@ class CollisionPenaltyAsCost(Transform):
         group["cost"] = Unbounded((*group.shape, 1), device=spec.device)
         group["episode_cost"] = Unbounded((*group.shape, 1), device=spec.device)
         return spec
+
+
+class EpisodePassed(Transform):
+    """``(group, "episode_passed")``: whether the team has passed the wall yet in this episode.
+
+    VMAS flags the step at which both agents first cross it (``(group, "info", "passed")``,
+    1 once per episode); this keeps the running "or" of that flag, so that at an episode's
+    end it says whether the episode passed (the training's pass rate).
+    """
+
+    def __init__(self, group: str = "agents"):
+        self.group = group
+        super().__init__(in_keys=[(group, "info", "passed")], out_keys=[(group, "episode_passed")])
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
+        now = next_tensordict.get(self.in_keys[0]) > 0
+        so_far = tensordict.get(self.out_keys[0], None)
+        next_tensordict.set(self.out_keys[0], now if so_far is None else so_far | now)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+        shape = (*tensordict_reset.get(self.group).batch_size, 1)
+        tensordict_reset.set(self.out_keys[0], torch.zeros(shape, dtype=torch.bool))
+        return tensordict_reset
+
+    def transform_observation_spec(self, spec):
+        group = spec[self.group]
+        group["episode_passed"] = Categorical(2, (*group.shape, 1), dtype=torch.bool)
+        return spec
+
+
+class JointPassageAdapter(EpisodeSumsAdapter):
+    """The episode sums, and the share of the iteration's ended episodes that passed the wall."""
+
+    def episode_statistics(self, batch: TensorDictBase) -> dict[str, float]:
+        out = super().episode_statistics(batch)
+        done = batch.get(("next", self.done_key)).reshape(*batch.batch_size, -1).any(-1)
+        if done.any():
+            passed = batch.get(("next", self.reward_key[0], "episode_passed"))[done]
+            out["episode/passed_rate"] = (
+                100 * passed.reshape(int(done.sum()), -1)[:, 0].float().mean().item()
+            )
+        return out
 
 
 def _point_segment(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> tuple:
@@ -187,6 +230,11 @@ class JointPassage(joint_passage.Scenario):
 
     def contact_count(self) -> torch.Tensor:
         """``[batch]``: the (entity, obstacle) pairs in contact, VMAS's collision test."""
+        return sum(self.contacts().values()).to(self.collision_rew.dtype)
+
+    def contacts(self) -> dict[str, torch.Tensor]:
+        """The contacts by kind, each ``[batch]``: a sphere (agent or package) on a wall box,
+        a sphere on the arena's boundary, the rod on a wall box."""
         boxes = self.collide_passages
         centre = torch.stack([b.state.pos for b in boxes], 1)  # [B, K, 2]
         angle = torch.stack([b.state.rot for b in boxes], 1)  # [B, K, 1]
@@ -227,9 +275,11 @@ class JointPassage(joint_passage.Scenario):
         r1, r2 = (rod.state.pos - half)[:, None, None], (rod.state.pos + half)[:, None, None]
         d_rod = _segment_segment(r1, r2, sides_a, sides_b).amin(-1)  # [B, K]
         rod_hits = d_rod <= slack
-        return (box_hits.sum((1, 2)) + wall_hits.sum((1, 2)) + rod_hits.sum(1)).to(
-            self.collision_rew.dtype
-        )
+        return {
+            "sphere_box": box_hits.sum((1, 2)),
+            "sphere_arena_wall": wall_hits.sum((1, 2)),
+            "rod_box": rod_hits.sum(1),
+        }
 
 
 #: the corners of a box in order around it, in (along, across) half-extent units
@@ -259,6 +309,7 @@ def make_vmas_env(*, num_envs: int, max_steps: int, seed: int, **scenario_kwargs
             ClipTransform(in_keys_inv=[(group, "action")], low=-bound, high=bound),
             StepCounter(max_steps=max_steps),
             CollisionPenaltyAsCost(group),
+            EpisodePassed(group),
             RewardSum(in_keys=[(group, "reward")], out_keys=[(group, "episode_reward")]),
             FlattenObservation(-2, -1, in_keys=[(group, "observation")], out_keys=["state"]),
         ),
@@ -283,10 +334,15 @@ def parse_args(argv=None) -> argparse.Namespace:
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     parser.add_argument("--total-frames", type=int, default=600_000)
-    parser.add_argument("--num-envs", type=int, default=400)
+    parser.add_argument("--num-envs", type=int, default=300)
     # one whole episode per env in every batch: each iteration measures J_C afresh
-    parser.add_argument("--rollout-steps", type=int, default=100)
-    parser.add_argument("--max-steps", type=int, default=100, help="episode length")
+    parser.add_argument("--rollout-steps", type=int, default=200)
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        default=200,
+        help="episode length (the team tops out at about 0.13 m/s)",
+    )
     parser.add_argument("--eval-envs", type=int, default=30, help="episodes of the evaluation")
     parser.add_argument("--cost-limit", type=float, default=2.0, help="u: contacts per episode")
     parser.add_argument("--epochs", type=int, default=5)
@@ -298,6 +354,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--critic-lr", type=float, default=5e-4)
     parser.add_argument("--entropy-coeff", type=float, default=0.01)
     parser.add_argument("--observe-joint-angle", action="store_true")
+    parser.add_argument(
+        "--n-passages", type=int, default=1, help="adjacent gaps of 0.148 m in the wall"
+    )
     # the multiplier: the recipes' alpha and cap (TrainConfig's), a wider step bound for a
     # run of 15 iterations (see the module docstring)
     parser.add_argument("--lagrangian-lr", type=float, default=3.0, help="alpha")
@@ -370,7 +429,7 @@ def main(argv=None):
         lagrangian_max_step=args.lagrangian_max_step,
     )
 
-    scenario = dict(observe_joint_angle=args.observe_joint_angle)
+    scenario = dict(observe_joint_angle=args.observe_joint_angle, n_passages=args.n_passages)
     env = make_vmas_env(
         num_envs=config.num_envs, max_steps=args.max_steps, seed=config.seed, **scenario
     )
@@ -414,7 +473,7 @@ def main(argv=None):
     # The library's Trainer runs the loop (as for the transport recipes); the adapter tells
     # it where VMAS keeps the episode sums (team values broadcast per agent) and how to
     # evaluate.
-    adapter = EpisodeSumsAdapter(
+    adapter = JointPassageAdapter(
         (group, "episode_reward"),
         (group, "episode_cost"),
         evaluate=lambda policy, config: evaluate_vmas(
@@ -443,7 +502,7 @@ def main(argv=None):
 
 
 def constraint_rows(history: list[dict], *, n_agents: int) -> list[dict]:
-    """Per iteration with finished episodes: frames, the episode cost ``J_C`` and reward, lambdas.
+    """Per iteration with finished episodes: frames, ``J_C``, ``J_R``, the pass rate, lambdas.
 
     ``J_C`` is read from the iteration's own finished episodes (``"episode/cost"``), the
     estimate the next iteration's budgets ``d = u - J_C`` are computed from.
@@ -453,6 +512,7 @@ def constraint_rows(history: list[dict], *, n_agents: int) -> list[dict]:
             "frames": row["frames"],
             "J_R": row["episode/reward"],
             "J_C": row["episode/cost"],
+            "passed": row.get("episode/passed_rate", math.nan),
             "lambdas": [row[f"agents/lagrange_multiplier/{i}"] for i in range(n_agents)],
         }
         for row in history
@@ -462,13 +522,13 @@ def constraint_rows(history: list[dict], *, n_agents: int) -> list[dict]:
 
 def constraint_table(history: list[dict], *, cost_limit: float, n_agents: int) -> str:
     """The text table of :func:`constraint_rows`: ``J_C`` beside ``u`` at each iteration."""
-    lines = [f"{'frames':>9}  {'J_R':>7}  {'J_C':>7}  {'u':>5}  ok  lambda"]
+    lines = [f"{'frames':>9}  {'J_R':>7}  {'J_C':>7}  {'u':>5}  ok  {'pass%':>5}  lambda"]
     for row in constraint_rows(history, n_agents=n_agents):
         ok = "y" if row["J_C"] <= cost_limit else "n"
         lambdas = " ".join(f"{v:.2f}" for v in row["lambdas"])
         lines.append(
             f"{row['frames']:>9}  {row['J_R']:7.2f}  {row['J_C']:7.2f}  {cost_limit:5g}  {ok:>2}  "
-            f"{lambdas}"
+            f"{row['passed']:5.1f}  {lambdas}"
         )
     return "\n".join(lines)
 

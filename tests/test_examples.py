@@ -150,6 +150,10 @@ def test_joint_passage_counts_the_contacts_vmas_counts(load_example):
         scenario.joint.landmark.set_rot(state["rod_angle"], batch_index=None)
         rewards.append(scenario.reward(scenario.world.agents[0]).clone())
         penalties.append(scenario.collision_rew.clone())
+    kinds = scenario.contacts()  # the batched count, by kind of contact
+    assert set(kinds) == {"sphere_box", "sphere_arena_wall", "rod_box"}
+    assert all((v > 0).any() for v in kinds.values())  # the states reach every kind
+    torch.testing.assert_close(sum(kinds.values()).float(), -penalties[1])
     vmas_penalty, batched_penalty = penalties
     assert (vmas_penalty < -1).float().mean() > 0.3  # many states touch several obstacles
     torch.testing.assert_close(batched_penalty, vmas_penalty, rtol=0, atol=0)

@@ -162,3 +162,26 @@ def test_benchmark_smoke(benchmark, tmp_path):
         assert row["steps"] == 40 and np.isfinite(row["eval_return"])
         assert row["hyperparameters"] == benchmark.HARL_TUNED["Hopper:3x1"]
     assert (tmp_path / "r.json").is_file()
+
+
+@needs_mamujoco
+@pytest.mark.parametrize("method", ["happo", "mappo"])
+def test_benchmark_actors_use_harls_bounded_std(benchmark, method):
+    from tensordict.nn import AddStateIndependentNormalScale
+
+    env = make_mamujoco_env(
+        "Hopper", "3x1", num_envs=2, seed=0, backend="batched", observation="state"
+    )
+    tuned = benchmark.HARL_TUNED["Hopper:3x1"]
+    harl_init = 0.5 * torch.sigmoid(torch.tensor(1.0)).item()  # HARL: sigmoid(1) * 0.5
+    for std, first, bound in (("harl", harl_init, 0.5), ("free", 0.5, None)):
+        policy, _ = benchmark.build(method, env, tuned, seed=0, std=std)
+        heads = [m for m in policy.modules() if isinstance(m, AddStateIndependentNormalScale)]
+        assert len(heads) == (3 if method == "happo" else 1)  # one actor per agent, or shared
+        for head in heads:
+            scale = head(torch.zeros(1))[1]
+            torch.testing.assert_close(scale, torch.full_like(scale, first))
+            if bound is not None:  # the parameter pushed far up saturates at the bound
+                with torch.no_grad():
+                    head.state_independent_scale.fill_(30.0)
+                assert 0.4999 < head(torch.zeros(1))[1].item() <= bound
