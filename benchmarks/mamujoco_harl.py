@@ -6,9 +6,12 @@ agent, sequential updates in a random order with the correction factor) and
 (gymnasium-robotics, ``make_mamujoco_env``), with HARL's tuned hyperparameters
 for each task (``tuned_configs/mamujoco/<task>/{happo,mappo}/config.json`` of
 PKU-MARL/HARL: 20 envs x 200 steps per iteration, one minibatch, three hidden
-layers of 128, lr 5e-4, initial std 0.5, and the task's PPO epochs, clip and
-entropy below). Each agent observes the global state and its one-hot index, as
-in HARL's MaMuJoCo.
+layers of 128, lr 5e-4, and the task's PPO epochs, clip and entropy below).
+Each agent observes the global state and its one-hot index, as in HARL's
+MaMuJoCo. The actors' std is HARL's ``0.5 sigmoid(p)`` from ``p = 1`` (0.37,
+bounded by 0.5; ``--std free``: the library's unbounded ``exp(p)`` from 0.5).
+On HalfCheetah 2x3 the bound is what made the policy walk by 200k steps: with
+the free std and the task's entropy bonus it stood still (README).
 
 The table puts our returns beside HARL's at the same number of env steps.
 HARL publishes its MaMuJoCo results as learning curves only (the README's

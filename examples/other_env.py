@@ -16,13 +16,17 @@ make it a constrained task for ``SequentialHAPPOUpdate``:
     RewardSum                 the episode reward, for J_R
     FlattenObservation        ``"state"``: every agent's observation, for the critics
 
+The scenario is :class:`JointPassage`, VMAS's own with its contact count batched (the
+same count, 1.6 times faster a step), and :class:`EpisodePassed` keeps whether each
+episode passed the wall, for the training's pass rate.
+
 The actors, critics, GAE, HAPPO losses, multipliers, the allocator and the ``Trainer``
 (logging, checkpoints, rollback, evaluation, figures) are exactly the ones the transport
 recipes use; only the group name and keys are read from the env, and an
 ``EpisodeSumsAdapter`` tells the Trainer where the episode sums are and how to evaluate.
 
 The constraint, ``J_C <= u`` with ``u = 2`` contacts per episode (entity-steps in
-contact with a wall box, VMAS's count), is enforced by the per-agent multipliers,
+contact with a wall box or the arena's edge, VMAS's count), is enforced by the per-agent multipliers,
 ``lambda_i <- clamp(lambda_i + clamp(alpha (L_C^i - c_i / H), -s, s), 0, cap)`` with
 budgets ``c_i = (u - J_C) / 2`` and ``H = (1 - gamma^L) / (1 - gamma)``. Why an earlier
 version of this file let them lag (lambda 0.58 after 1M frames, J_C 60-90) and what the
@@ -334,14 +338,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     parser.add_argument("--total-frames", type=int, default=600_000)
-    parser.add_argument("--num-envs", type=int, default=300)
+    parser.add_argument("--num-envs", type=int, default=400)
     # one whole episode per env in every batch: each iteration measures J_C afresh
-    parser.add_argument("--rollout-steps", type=int, default=200)
+    parser.add_argument("--rollout-steps", type=int, default=100)
     parser.add_argument(
         "--max-steps",
         type=int,
-        default=200,
-        help="episode length (the team tops out at about 0.13 m/s)",
+        default=100,
+        help="episode length (the team tops out at about 0.13 m/s: 1.3 m in 100 steps)",
     )
     parser.add_argument("--eval-envs", type=int, default=30, help="episodes of the evaluation")
     parser.add_argument("--cost-limit", type=float, default=2.0, help="u: contacts per episode")
