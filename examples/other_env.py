@@ -159,6 +159,8 @@ class EpisodePassed(Transform):
 class JointPassageAdapter(EpisodeSumsAdapter):
     """The episode sums, and the share of the iteration's ended episodes that passed the wall."""
 
+    label = "vmas joint_passage"
+
     def episode_statistics(self, batch: TensorDictBase) -> dict[str, float]:
         out = super().episode_statistics(batch)
         done = batch.get(("next", self.done_key)).reshape(*batch.batch_size, -1).any(-1)

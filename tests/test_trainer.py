@@ -110,3 +110,24 @@ def test_an_env_other_than_the_transport_env_needs_an_adapter(tmp_path):
     assert (
         other._state()["env_generator"] is None and other.env_adapter.evaluate(None, config) is None
     )
+
+
+def test_progress_bar_names_the_adapters_env_or_the_scene():
+    pytest.importorskip("tqdm")
+    from torchrl_collab.training.adapters import EnvAdapter, EpisodeSumsAdapter
+    from torchrl_collab.training.trainer import _progress
+
+    config = TrainConfig(method="uca", scene="corridor", total_frames=10)
+    assert EnvAdapter.label is None and EpisodeSumsAdapter("r", "c").label is None
+
+    class Named(EpisodeSumsAdapter):
+        label = "vmas joint_passage"
+
+    for adapter, desc in (
+        (Named("r", "c"), "uca vmas joint_passage"),
+        (EnvAdapter(), "uca corridor"),
+    ):
+        bar = _progress(config, 0, adapter.label or config.scene)
+        assert bar.desc == desc
+        bar.close()
+    assert _progress(TrainConfig(progress=False), 0, "x") is None

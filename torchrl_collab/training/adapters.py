@@ -38,8 +38,11 @@ class EnvAdapter:
 
     Only :meth:`episode_statistics` must be written; the other methods default
     to "nothing to do" (no RNG of the env's own beyond torch's global one, which
-    the Trainer checkpoints anyway; no evaluation; no figure).
+    the Trainer checkpoints anyway; no evaluation; no figure). ``label`` names the
+    env in the progress bar (``None``: the config's scene).
     """
+
+    label: str | None = None
 
     def episode_statistics(self, batch: TensorDictBase) -> dict[str, float]:
         """Scalars for the log of a collected ``[*B, T]`` batch.
