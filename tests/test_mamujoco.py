@@ -167,8 +167,6 @@ def test_benchmark_smoke(benchmark, tmp_path):
 @needs_mamujoco
 @pytest.mark.parametrize("method", ["happo", "mappo"])
 def test_benchmark_actors_use_harls_bounded_std(benchmark, method):
-    from tensordict.nn import AddStateIndependentNormalScale
-
     env = make_mamujoco_env(
         "Hopper", "3x1", num_envs=2, seed=0, backend="batched", observation="state"
     )
@@ -176,7 +174,7 @@ def test_benchmark_actors_use_harls_bounded_std(benchmark, method):
     harl_init = 0.5 * torch.sigmoid(torch.tensor(1.0)).item()  # HARL: sigmoid(1) * 0.5
     for std, first, bound in (("harl", harl_init, 0.5), ("free", 0.5, None)):
         policy, _ = benchmark.build(method, env, tuned, seed=0, std=std)
-        heads = [m for m in policy.modules() if isinstance(m, AddStateIndependentNormalScale)]
+        heads = [m for m in policy.modules() if hasattr(m, "state_independent_scale")]
         assert len(heads) == (3 if method == "happo" else 1)  # one actor per agent, or shared
         for head in heads:
             scale = head(torch.zeros(1))[1]

@@ -1,6 +1,7 @@
 """Actor / critic builders, the joint policy, one update on a rollout of a mock team env."""
 
 import math
+import pickle
 
 import pytest
 import torch
@@ -286,6 +287,11 @@ def test_bounded_scale_starts_at_init_scale_and_never_passes_max_scale():
         scale_module.state_independent_scale.fill_(50.0)
     td = actor(TensorDict({"observation": torch.randn(6, 4)}, [6]))
     assert torch.all(td["scale"] <= 0.5) and torch.all(td["scale"] > 0.499)
+    # a plain module: it pickles (process and Ray collector workers receive the policy so)
+    again = pickle.loads(pickle.dumps(actor))
+    torch.testing.assert_close(
+        again(TensorDict({"observation": torch.randn(2, 4)}, [2]))["scale"], td["scale"][:2]
+    )
     # unbounded by default: exp(p) from init_scale
     free = make_actor(4, 3, init_scale=0.5)
     torch.testing.assert_close(
@@ -296,7 +302,7 @@ def test_bounded_scale_starts_at_init_scale_and_never_passes_max_scale():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(max_scale=0.5, init_scale=0.5), "init_scale must be < max_scale"),
+        (dict(max_scale=0.5, init_scale=0.5), r"init_scale must be in \(0, max_scale=0.5\)"),
         (dict(max_scale=0.0), "max_scale must be a finite number > 0"),
         (dict(max_scale=float("inf")), "max_scale must be a finite number > 0"),
     ],

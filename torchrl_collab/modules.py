@@ -28,17 +28,13 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
-from tensordict.nn import (
-    AddStateIndependentNormalScale,
-    TensorDictModule,
-    TensorDictModuleBase,
-    add_custom_mapping,
-)
+from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor
 
 __all__ = [
     "AgentView",
+    "BoundedNormalScale",
     "ExpandAgents",
     "MultiAgentPolicy",
     "make_actor",
@@ -245,24 +241,38 @@ def make_mlp(
     return mlp
 
 
-def bounded_scale_mapping(max_scale: float) -> str:
-    """The name of the mapping ``p -> max_scale * sigmoid(p)``, registered with tensordict.
+class BoundedNormalScale(nn.Module):
+    """``loc -> (loc, max_scale * sigmoid(p))``: a state-independent std bounded by ``max_scale``.
 
     HARL's Gaussian actors bound their standard deviation this way
-    (``sigmoid(log_std / std_x_coef) * std_y_coef``, ``std_x_coef = 1``), so
-    that an entropy bonus cannot grow it past ``max_scale``. The name can be
-    given as ``scale_mapping`` to any tensordict / TorchRL module that takes one.
+    (``sigmoid(log_std / std_x_coef) * std_y_coef``, ``std_x_coef = 1``), so that
+    an entropy bonus cannot grow it past ``max_scale``. ``p`` starts where the std is
+    ``init_scale``: ``p = log(init_scale / (max_scale - init_scale))``. The parameter
+    has the name TorchRL's :class:`~tensordict.nn.AddStateIndependentNormalScale`
+    gives its own (``state_independent_scale``), which this replaces for a bounded std.
 
     Example:
-        >>> from tensordict.nn import mappings
-        >>> mappings(bounded_scale_mapping(0.5))(torch.tensor([0.0, 100.0]))
-        tensor([0.2500, 0.5000])
+        >>> head = BoundedNormalScale(2, max_scale=0.5, init_scale=0.25)
+        >>> loc, scale = head(torch.zeros(3, 2))
+        >>> scale
+        tensor([[0.2500, 0.2500],
+                [0.2500, 0.2500],
+                [0.2500, 0.2500]], grad_fn=<ExpandBackward0>)
     """
-    if not max_scale > 0 or not math.isfinite(max_scale):
-        raise ValueError(f"max_scale must be a finite number > 0, got {max_scale!r}.")
-    name = f"torchrl_collab_bounded_sigmoid_{max_scale!r}"
-    add_custom_mapping(name, lambda p: max_scale * torch.sigmoid(p))
-    return name
+
+    def __init__(self, action_dim: int, *, max_scale: float, init_scale: float):
+        super().__init__()
+        if not max_scale > 0 or not math.isfinite(max_scale):
+            raise ValueError(f"max_scale must be a finite number > 0, got {max_scale!r}.")
+        if not 0 < init_scale < max_scale:
+            raise ValueError(f"init_scale must be in (0, max_scale={max_scale}), got {init_scale}.")
+        self.max_scale = float(max_scale)
+        logit = math.log(init_scale / (max_scale - init_scale))  # inverts the sigmoid
+        self.state_independent_scale = nn.Parameter(torch.full((action_dim,), logit))
+
+    def forward(self, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        scale = self.max_scale * torch.sigmoid(self.state_independent_scale)
+        return loc, scale.expand_as(loc)
 
 
 def make_actor(
@@ -287,7 +297,7 @@ def make_actor(
 
     The standard deviation starts at ``init_scale``: ``exp(p)`` of a free
     parameter ``p``, or with ``max_scale`` HARL's bounded
-    ``max_scale * sigmoid(p)`` (:func:`bounded_scale_mapping`; HARL's
+    ``max_scale * sigmoid(p)`` (:class:`BoundedNormalScale`; HARL's
     MaMuJoCo actors: ``max_scale = 0.5``, ``init_scale = 0.5 sigmoid(1) = 0.366``).
 
     Example:
@@ -301,12 +311,11 @@ def make_actor(
     if init_scale <= 0:
         raise ValueError(f"init_scale must be > 0, got {init_scale}.")
     if max_scale is None:
-        scale_mapping, init_value = "exp", math.log(init_scale)
+        scale_head = AddStateIndependentNormalScale(
+            action_dim, scale_mapping="exp", init_value=math.log(init_scale)
+        )
     else:
-        scale_mapping = bounded_scale_mapping(max_scale)  # checks max_scale
-        if not init_scale < max_scale:
-            raise ValueError(f"init_scale must be < max_scale={max_scale}, got {init_scale}.")
-        init_value = math.log(init_scale / (max_scale - init_scale))  # inverts the sigmoid
+        scale_head = BoundedNormalScale(action_dim, max_scale=max_scale, init_scale=init_scale)
     net = nn.Sequential(
         make_mlp(
             observation_dim,
@@ -315,9 +324,7 @@ def make_actor(
             activation_class=activation_class,
             input_norm=input_norm,
         ),
-        AddStateIndependentNormalScale(
-            action_dim, scale_mapping=scale_mapping, init_value=init_value
-        ),
+        scale_head,
     )
     action_key = unravel_key(action_key)
     prefix = action_key[:-1] if isinstance(action_key, tuple) else ()
