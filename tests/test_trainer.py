@@ -127,7 +127,7 @@ def test_progress_bar_names_the_adapters_env_or_the_scene():
         (Named("r", "c"), "uca vmas joint_passage"),
         (EnvAdapter(), "uca corridor"),
     ):
-        bar = _progress(config, 0, adapter.label or config.scene)
+        bar = _progress(config, 0, adapter.label)
         assert bar.desc == desc
         bar.close()
     assert _progress(TrainConfig(progress=False), 0, "x") is None

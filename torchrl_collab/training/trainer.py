@@ -166,7 +166,7 @@ class Trainer:
         remaining = cfg.total_frames - self.frames
         if remaining > 0:
             self.collector = collector = self.make_collector(max(remaining, cfg.frames_per_batch))
-            bar = _progress(cfg, self.frames, getattr(self.env_adapter, "label", None) or cfg.scene)
+            bar = _progress(cfg, self.frames, getattr(self.env_adapter, "label", None))
             failed = True
             try:
                 batches = iter(collector)
@@ -699,7 +699,7 @@ def train_method(config: TrainConfig):
     return Trainer(config, env, policy, update, allocator=allocator).train()
 
 
-def _progress(config: TrainConfig, initial: int, env_label: str):
+def _progress(config: TrainConfig, initial: int, env_label: str | None = None):
     if not config.progress:
         return None
     from tqdm import tqdm
@@ -709,7 +709,7 @@ def _progress(config: TrainConfig, initial: int, env_label: str):
         initial=initial,
         unit="frames",
         dynamic_ncols=True,
-        desc=f"{config.method} {env_label}",
+        desc=f"{config.method} {env_label or config.scene}",
     )
 
 
