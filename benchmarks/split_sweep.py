@@ -40,7 +40,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from torchrl_collab.comparison import (
     METRICS,
@@ -50,6 +49,7 @@ from torchrl_collab.comparison import (
     find_runs,
     format_interval,
     interval_estimates,
+    load_history,
     load_run_config,
     outcome_matrix,
     paired_difference,
@@ -57,7 +57,7 @@ from torchrl_collab.comparison import (
     run_dir_name,
     select_runs,
 )
-from torchrl_collab.training import CHECKPOINT, TrainConfig, parse_config
+from torchrl_collab.training import TrainConfig, parse_config
 
 DEFAULT_SHARES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 PER_RUN_FLAGS = {
@@ -220,12 +220,8 @@ def _share_of_name(arm: str) -> float | None:
 
 
 def histories(runs: dict[int, dict]) -> dict[int, list[dict]]:
-    """Each seed's training history (the checkpoint's rows)."""
-    out = {}
-    for seed, summary in sorted(runs.items()):
-        saved = torch.load(Path(summary["run_dir"]) / CHECKPOINT, weights_only=False)
-        out[seed] = saved["history"]
-    return out
+    """Each seed's training history (:func:`~torchrl_collab.comparison.load_history`)."""
+    return {seed: load_history(summary["run_dir"]) for seed, summary in sorted(runs.items())}
 
 
 def last_values(history: list[dict], key: str, last: int) -> list[float]:

@@ -49,6 +49,7 @@ from torchrl_collab.comparison import (
     find_runs,
     format_interval,
     interval_estimates,
+    load_history,
     load_run_config,
     outcome_matrix,
     paired_difference,
@@ -57,7 +58,7 @@ from torchrl_collab.comparison import (
     run_dir_name,
     select_runs,
 )
-from torchrl_collab.training import CHECKPOINT, METHODS, TrainConfig, parse_config
+from torchrl_collab.training import METHODS, TrainConfig, parse_config
 
 LABELS = {
     "mappo": "MAPPO",
@@ -296,14 +297,11 @@ def ours_vs_uca(results, *, reps: int, confidence: float, seed: int) -> dict | N
 
 def curves(results: dict[str, dict[int, dict]], *, reps: int, confidence: float, seed: int):
     """Training curves per method: the mean over seeds and its bootstrap band."""
-    import torch
-
     out = {}
     for method in [m for m in LABELS if m in results]:
         histories = []
         for s in sorted(results[method]):
-            saved = torch.load(Path(results[method][s]["run_dir"]) / CHECKPOINT, weights_only=False)
-            histories.append(saved["history"])
+            histories.append(load_history(results[method][s]["run_dir"]))
         options = dict(reps=reps, confidence=confidence, seed=seed)
         reward = curve_band(histories, "episode/reward", **options)
         cost = curve_band(histories, "episode/cost", **options)

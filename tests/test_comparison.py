@@ -205,6 +205,32 @@ def test_a_comparison_killed_between_runs_trains_only_what_is_missing(
     assert spy == []  # everything done: nothing trained
 
 
+def test_a_run_record_without_its_checkpoint_builds_the_same_table(
+    out_dir, load_recipe, read_json, tmp_path
+):
+    """config.json + summary.json + history.json stand in for a run whose checkpoint is gone
+    (records kept under docs/results/, say)."""
+    import torch
+
+    saved = torch.load(out_dir / "uca_s0" / "checkpoint.pt", weights_only=False)
+    history = comparison.load_history(out_dir / "uca_s0")
+    assert history and json.dumps(history) == json.dumps(saved["history"])  # NaN == NaN
+    records = tmp_path / "records"
+    for run in ("safe_happo_s0", "uca_s0"):
+        (records / run).mkdir(parents=True)
+        for name in ("config.json", "summary.json", "history.json"):
+            shutil.copy(out_dir / run / name, records / run / name)
+    compare = load_recipe("compare")
+    compare.main(["--table-only", "--out-dir", str(out_dir)] + FAST)
+    compare.main(["--table-only", "--out-dir", str(records)] + FAST)
+    full, kept = (read_json(d / "table2.json")["methods"] for d in (out_dir, records))
+    assert kept == full
+    # no history and no checkpoint: named, never an empty curve
+    (records / "uca_s0" / "history.json").unlink()
+    with pytest.raises(comparison.RunNotReady, match="neither history.json nor checkpoint.pt"):
+        comparison.load_history(records / "uca_s0")
+
+
 @pytest.mark.slow
 def test_table_only_builds_from_the_directories_and_refuses_bad_ones(
     out_dir, spy, load_recipe, capsys, read_json

@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrl_collab.training import CHECKPOINT, TrainConfig, train_method
+from torchrl_collab.training import CHECKPOINT, HISTORY, TrainConfig, train_method
 
 __all__ = [
     "EXECUTION_FIELDS",
@@ -62,6 +62,7 @@ __all__ = [
     "check_run_config",
     "check_same_experiment",
     "collect_runs",
+    "load_history",
     "load_run_config",
     "select_runs",
     "METRICS",
@@ -216,6 +217,20 @@ def evaluate_run(run_dir: str | Path) -> dict:
     summary = {**(json.loads(path.read_text()) if path.is_file() else {}), **row}
     path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def load_history(run_dir: str | Path) -> list[dict]:
+    """A run's training history: its ``history.json`` (written when the run ends), else the
+    one in its checkpoint. The JSON is what lets a run's record (``config.json``,
+    ``summary.json``, ``history.json``) stand in for the run in a table and its curves once
+    the checkpoint is gone, e.g. kept under version control."""
+    run_dir = Path(run_dir)
+    if (run_dir / HISTORY).is_file():
+        return json.loads((run_dir / HISTORY).read_text())
+    if not (run_dir / CHECKPOINT).is_file():
+        raise RunNotReady(f"{run_dir} has neither {HISTORY} nor {CHECKPOINT}: no training curve")
+    saved = torch.load(run_dir / CHECKPOINT, weights_only=False, map_location="cpu")
+    return list(saved["history"])
 
 
 def find_runs(out_dir: str | Path) -> dict[tuple[str, int], Path]:

@@ -24,6 +24,7 @@ from torchrl_collab.training.config import (
 from torchrl_collab.training.diagnostics import flatten_diagnostics
 from torchrl_collab.training.trainer import (
     CHECKPOINT,
+    HISTORY,
     CollectorFailed,
     Trainer,
     TrainingDiverged,
@@ -34,6 +35,7 @@ from torchrl_collab.training.trainer import (
 __all__ = [
     "ALLOCATORS",
     "CHECKPOINT",
+    "HISTORY",
     "COLLECTOR_BACKENDS",
     "CollectorFailed",
     "EnvAdapter",

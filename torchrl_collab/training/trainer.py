@@ -58,6 +58,8 @@ from torchrl_collab.training.config import TrainConfig
 from torchrl_collab.training.diagnostics import flatten_diagnostics
 
 CHECKPOINT = "checkpoint.pt"
+#: The training history (one dict of scalars per logged iteration), written when a run ends.
+HISTORY = "history.json"
 
 
 class TrainingDiverged(RuntimeError):
@@ -589,6 +591,9 @@ class Trainer:
             "rollbacks": self.rollbacks,
         }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        # the curves without the checkpoint: a run's record (config, summary, history) is a
+        # few hundred kB of JSON that can be kept and shared where checkpoints are not
+        (self.run_dir / HISTORY).write_text(json.dumps(self.history) + "\n")
         self.plot(result)
         return result
 
