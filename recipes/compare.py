@@ -8,6 +8,7 @@ training seed:
     python recipes/compare.py --seeds 0 1 2 3 4 --out-dir runs/compare
     python recipes/compare.py --methods safe_happo uca --seeds 0 1 --num-threads 1
     python recipes/compare.py --table-only --out-dir runs/compare   # train nothing
+    python recipes/compare.py --table-only --out-dir runs/compare --export docs/results/compare
 
 Run directories: ``OUT/<method>_s<seed>/`` (``config.json``, ``checkpoint.pt``, and
 ``summary.json`` with the per-trial outcomes once the run is done; see
@@ -18,7 +19,10 @@ split over invocations and machines: train some methods or seeds in each (``--me
 ``--table-only``, which trains nothing and takes every ``<method>_s<seed>`` directory it
 finds (or those of ``--methods`` / ``--seeds``; a requested run that is missing or not
 done is an error, never left out). A run whose config differs from the others (or from
-the flags given) is refused, naming the fields.
+the flags given) is refused, naming the fields. A done run's *record* (``config.json``,
+``summary.json``, ``history.json``, ``eval.json``: tens of kB, no checkpoint) is enough
+for the table and the curves: ``--export DIR`` copies the records and the table to
+``DIR``, e.g. to keep them under version control and add seeds to them later.
 
 Writes, in ``--out-dir``:
 
@@ -46,6 +50,7 @@ from torchrl_collab.comparison import (
     RunNotReady,
     collect_runs,
     curve_band,
+    export_record,
     find_runs,
     format_interval,
     interval_estimates,
@@ -113,6 +118,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--confidence", type=float, default=0.95, help="coverage of the intervals")
     parser.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the resampling")
+    parser.add_argument(
+        "--export",
+        default=None,
+        metavar="DIR",
+        help="also copy each run's record (its JSON files, no checkpoint) and the table into DIR, "
+        "where --table-only --out-dir DIR builds the same table",
+    )
     return parser
 
 
@@ -345,7 +357,20 @@ def main(argv=None):
             title=f"{scene}: mean over seeds {data['seeds']} "
             f"({100 * ours.confidence:g} % interval shaded)",
         )
+    if ours.export:
+        export(results, out_dir, Path(ours.export))
     return data["methods"]
+
+
+def export(results: dict[str, dict[int, dict]], out_dir: Path, dest: Path) -> None:
+    """The runs' records and the table files, copied to ``dest``."""
+    for runs in results.values():
+        for summary in runs.values():
+            export_record(summary["run_dir"], dest)
+    for name in ("table2.md", "table2.json", "fig2_training_curves.png"):
+        if (out_dir / name).is_file() and out_dir.resolve() != dest.resolve():
+            (dest / name).write_bytes((out_dir / name).read_bytes())
+    print(f"records of {sum(map(len, results.values()))} runs exported to {dest}")
 
 
 if __name__ == "__main__":

@@ -215,16 +215,20 @@ def test_a_run_record_without_its_checkpoint_builds_the_same_table(
     saved = torch.load(out_dir / "uca_s0" / "checkpoint.pt", weights_only=False)
     history = comparison.load_history(out_dir / "uca_s0")
     assert history and json.dumps(history) == json.dumps(saved["history"])  # NaN == NaN
+    (out_dir / "safe_happo_s0" / "history.json").unlink()  # a run from before history.json
     records = tmp_path / "records"
-    for run in ("safe_happo_s0", "uca_s0"):
-        (records / run).mkdir(parents=True)
-        for name in ("config.json", "summary.json", "history.json"):
-            shutil.copy(out_dir / run / name, records / run / name)
     compare = load_recipe("compare")
-    compare.main(["--table-only", "--out-dir", str(out_dir)] + FAST)
+    compare.main(["--table-only", "--out-dir", str(out_dir), "--export", str(records)] + FAST)
+    assert sorted(p.name for p in (records / "safe_happo_s0").iterdir()) == sorted(
+        comparison.RECORD_FILES
+    )
+    assert (records / "table2.md").read_text() == (out_dir / "table2.md").read_text()
     compare.main(["--table-only", "--out-dir", str(records)] + FAST)
     full, kept = (read_json(d / "table2.json")["methods"] for d in (out_dir, records))
     assert kept == full
+    assert comparison.load_history(records / "safe_happo_s0") != []
+    with pytest.raises(comparison.RunNotReady, match="is not done"):
+        comparison.export_record(tmp_path, records)
     # no history and no checkpoint: named, never an empty curve
     (records / "uca_s0" / "history.json").unlink()
     with pytest.raises(comparison.RunNotReady, match="neither history.json nor checkpoint.pt"):

@@ -62,6 +62,7 @@ __all__ = [
     "check_run_config",
     "check_same_experiment",
     "collect_runs",
+    "export_record",
     "load_history",
     "load_run_config",
     "select_runs",
@@ -231,6 +232,30 @@ def load_history(run_dir: str | Path) -> list[dict]:
         raise RunNotReady(f"{run_dir} has neither {HISTORY} nor {CHECKPOINT}: no training curve")
     saved = torch.load(run_dir / CHECKPOINT, weights_only=False, map_location="cpu")
     return list(saved["history"])
+
+
+#: What :func:`export_record` keeps of a run: enough for ``--table-only`` and the curves.
+RECORD_FILES = ("config.json", SUMMARY, HISTORY, "eval.json")
+
+
+def export_record(run_dir: str | Path, dest: str | Path) -> Path:
+    """Copy a done run's record (:data:`RECORD_FILES`, no checkpoint) to ``dest/<run name>``;
+    returns that directory. A run from before ``history.json`` gets one from its checkpoint.
+
+    Raises:
+        RunNotReady: the run has no ``summary.json`` (it is not done), naming it.
+    """
+    run_dir = Path(run_dir)
+    if not (run_dir / SUMMARY).is_file():
+        raise RunNotReady(f"{run_dir} is not done (no {SUMMARY}): nothing to export")
+    out = Path(dest) / run_dir.name
+    out.mkdir(parents=True, exist_ok=True)
+    for name in RECORD_FILES:
+        if (run_dir / name).is_file():
+            (out / name).write_bytes((run_dir / name).read_bytes())
+    if not (out / HISTORY).is_file():
+        (out / HISTORY).write_text(json.dumps(load_history(run_dir)) + "\n")
+    return out
 
 
 def find_runs(out_dir: str | Path) -> dict[tuple[str, int], Path]:
