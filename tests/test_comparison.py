@@ -215,6 +215,7 @@ def test_a_run_record_without_its_checkpoint_builds_the_same_table(
     saved = torch.load(out_dir / "uca_s0" / "checkpoint.pt", weights_only=False)
     history = comparison.load_history(out_dir / "uca_s0")
     assert history and json.dumps(history) == json.dumps(saved["history"])  # NaN == NaN
+    saved_rows = comparison.load_history(out_dir / "safe_happo_s0")
     (out_dir / "safe_happo_s0" / "history.json").unlink()  # a run from before history.json
     records = tmp_path / "records"
     compare = load_recipe("compare")
@@ -224,9 +225,12 @@ def test_a_run_record_without_its_checkpoint_builds_the_same_table(
     )
     assert (records / "table2.md").read_text() == (out_dir / "table2.md").read_text()
     compare.main(["--table-only", "--out-dir", str(records)] + FAST)
-    full, kept = (read_json(d / "table2.json")["methods"] for d in (out_dir, records))
-    assert kept == full
-    assert comparison.load_history(records / "safe_happo_s0") != []
+    full, from_records = (read_json(d / "table2.json")["methods"] for d in (out_dir, records))
+    assert from_records == full
+    kept = comparison.load_history(records / "safe_happo_s0")
+    assert [r["frames"] for r in kept] == [r["frames"] for r in saved_rows] != []
+    assert set().union(*kept) < set().union(*saved_rows)  # the per-update diagnostics dropped
+    assert {"d", "share/0", "agents/lagrange_multiplier/0"} <= set().union(*kept)
     with pytest.raises(comparison.RunNotReady, match="is not done"):
         comparison.export_record(tmp_path, records)
     # no history and no checkpoint: named, never an empty curve

@@ -222,12 +222,14 @@ def evaluate_run(run_dir: str | Path) -> dict:
 
 def load_history(run_dir: str | Path) -> list[dict]:
     """A run's training history: its ``history.json`` (written when the run ends), else the
-    one in its checkpoint. The JSON is what lets a run's record (``config.json``,
+    one in its checkpoint; rows either way (a record's columns, :func:`compact_history`, are
+    turned back into rows). The JSON is what lets a run's record (``config.json``,
     ``summary.json``, ``history.json``) stand in for the run in a table and its curves once
     the checkpoint is gone, e.g. kept under version control."""
     run_dir = Path(run_dir)
     if (run_dir / HISTORY).is_file():
-        return json.loads((run_dir / HISTORY).read_text())
+        history = json.loads((run_dir / HISTORY).read_text())
+        return _rows(history) if isinstance(history, dict) else history  # an exported record
     if not (run_dir / CHECKPOINT).is_file():
         raise RunNotReady(f"{run_dir} has neither {HISTORY} nor {CHECKPOINT}: no training curve")
     saved = torch.load(run_dir / CHECKPOINT, weights_only=False, map_location="cpu")
@@ -236,11 +238,69 @@ def load_history(run_dir: str | Path) -> list[dict]:
 
 #: What :func:`export_record` keeps of a run: enough for ``--table-only`` and the curves.
 RECORD_FILES = ("config.json", SUMMARY, HISTORY, "eval.json")
+#: The history a record keeps: these keys, and those that start with the ones ending in
+#: ``/``: the curves, the multiplier, the allocation, the contacts, the timings (about 40
+#: of the ~100 keys a safe-HAPPO iteration logs: the rest are per-update diagnostics).
+RECORD_HISTORY_KEYS = (
+    "iteration",
+    "frames",
+    "episodes",
+    "episode/",
+    "J_R",
+    "J_C",
+    "d",
+    "share/",
+    "budget/",
+    "allocator/objective",
+    "agents/lagrange_multiplier/",
+    "agents/entropy/",
+    "critic/explained_variance_reward",
+    "critic/explained_variance_cost",
+    "contacts/",
+    "time_collect_s",
+    "time_update_s",
+    "rollbacks",
+)
+
+
+def _kept(key: str) -> bool:
+    return any(key == k or (k.endswith("/") and key.startswith(k)) for k in RECORD_HISTORY_KEYS)
+
+
+def compact_history(history: Sequence[Mapping]) -> dict[str, list]:
+    """The kept keys of a history (:data:`RECORD_HISTORY_KEYS`) as columns, one value per
+    row (``None`` where a row did not log the key or logged a non-finite value), floats to
+    6 significant digits: about a twentieth of the rows' JSON, and strict JSON.
+    :func:`load_history` reads it back as rows, without the ``None`` entries.
+
+    Example:
+        >>> compact_history([{"frames": 10, "J_C": 0.1234567, "agents/kl/0": 1.0},
+        ...                  {"frames": 20, "J_C": float("nan")}])
+        {'frames': [10, 20], 'J_C': [0.123457, None]}
+    """
+    keys = list(dict.fromkeys(k for row in history for k in row if _kept(k)))
+
+    def value(row, key):
+        v = row.get(key)
+        if isinstance(v, float):
+            return float(f"{v:.6g}") if math.isfinite(v) else None
+        return v
+
+    return {key: [value(row, key) for row in history] for key in keys}
+
+
+def _rows(columns: Mapping[str, list]) -> list[dict]:
+    length = max(map(len, columns.values()), default=0)
+    return [
+        {k: v[i] for k, v in columns.items() if i < len(v) and v[i] is not None}
+        for i in range(length)
+    ]
 
 
 def export_record(run_dir: str | Path, dest: str | Path) -> Path:
-    """Copy a done run's record (:data:`RECORD_FILES`, no checkpoint) to ``dest/<run name>``;
-    returns that directory. A run from before ``history.json`` gets one from its checkpoint.
+    """Copy a done run's record to ``dest/<run name>``: its config, summary and evaluation
+    as they are and its history compacted (:func:`compact_history`); no checkpoint.
+    Returns that directory.
 
     Raises:
         RunNotReady: the run has no ``summary.json`` (it is not done), naming it.
@@ -248,13 +308,13 @@ def export_record(run_dir: str | Path, dest: str | Path) -> Path:
     run_dir = Path(run_dir)
     if not (run_dir / SUMMARY).is_file():
         raise RunNotReady(f"{run_dir} is not done (no {SUMMARY}): nothing to export")
+    history = compact_history(load_history(run_dir))
     out = Path(dest) / run_dir.name
     out.mkdir(parents=True, exist_ok=True)
     for name in RECORD_FILES:
-        if (run_dir / name).is_file():
+        if name != HISTORY and (run_dir / name).is_file():
             (out / name).write_bytes((run_dir / name).read_bytes())
-    if not (out / HISTORY).is_file():
-        (out / HISTORY).write_text(json.dumps(load_history(run_dir)) + "\n")
+    (out / HISTORY).write_text(json.dumps(history, separators=(",", ":")) + "\n")
     return out
 
 
