@@ -591,8 +591,8 @@ class Trainer:
             "rollbacks": self.rollbacks,
         }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        # the curves without the checkpoint: a run's record (config, summary, history) is a
-        # few hundred kB of JSON that can be kept and shared where checkpoints are not
+        # the curves without the checkpoint: a run's record (config, summary, history) is
+        # JSON that can be kept and shared where checkpoints are not (comparison.export_record)
         (self.run_dir / HISTORY).write_text(json.dumps(self.history) + "\n")
         self.plot(result)
         return result
