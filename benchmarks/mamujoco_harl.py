@@ -17,8 +17,10 @@ The table puts our returns beside HARL's at the same number of env steps.
 HARL publishes its MaMuJoCo results as learning curves only (the README's
 ``assets/mamujoco_on_policy_learning_curve.jpg``, the same figure as the paper's,
 Zhong et al., *Heterogeneous-Agent Reinforcement Learning*, JMLR 25, 2024):
-the HARL columns are read off that plot by eye, roughly (about +-150 at these
-scales), at the step counts listed in :data:`HARL_CURVES`. They are evaluation
+the HARL columns are read off that figure by pixel (``benchmarks/harl_figure.py``:
+each method's line and its shaded spread, at the step counts of :data:`HARL_CURVES`,
+interpolated between them). Each panel spans 10M steps, so the budgets here sit in
+its first twentieth: one pixel is 33k steps. They are evaluation
 returns of the deterministic policy (HARL: 40 episodes); ours are the mean
 return of ``--eval-episodes`` deterministic episodes at the end, and the mean
 return of the training episodes that ended in the last iterations.
@@ -70,18 +72,52 @@ HARL_TUNED = {
 #: For the other tasks: HARL's default MaMuJoCo values (harl/configs/algos_cfgs).
 HARL_DEFAULT = {"epochs": 5, "clip": 0.2, "entropy": 0.01}
 
-#: Evaluation returns read off HARL's on-policy MaMuJoCo figure (README asset
-#: ``mamujoco_on_policy_learning_curve.jpg``; the -v2 tasks), by eye: {task: {method:
-#: {steps: return}}}. Rough: about +-150 at these scales; HARL's shaded spread is
-#: narrower than that this early for HalfCheetah, about +-100 to 300 for Hopper.
+#: HARL's evaluation returns, read off its on-policy MaMuJoCo figure (README asset
+#: ``mamujoco_on_policy_learning_curve.jpg``; the -v2 tasks, 10M steps a panel) by pixel
+#: with ``benchmarks/harl_figure.py``: {task: {method: {steps: (line, band low, band
+#: high)}}}. One pixel is 33k steps and 18 (Hopper) to 32 (HalfCheetah) of return; the
+#: band's edges are approximate where two methods' bands overlap. Points where the
+#: method's line is drawn under another's are left out (Hopper MAPPO before 400k).
 HARL_CURVES = {
     "HalfCheetah:2x3": {
-        "happo": {100_000: 90, 200_000: 490, 300_000: 980, 500_000: 1470},
-        "mappo": {100_000: 90, 200_000: 450, 300_000: 750, 500_000: 1200},
+        "happo": {
+            100_000: (110, 0, 290),
+            200_000: (560, 430, 760),
+            300_000: (880, 680, 1040),
+            400_000: (1150, 960, 1290),
+            500_000: (1450, 1180, 1710),
+            600_000: (1690, 1480, 1870),
+            800_000: (2200, 1970, 2370),
+            1_000_000: (2700, 2510, 2980),
+        },
+        "mappo": {
+            200_000: (390, 360, 640),
+            300_000: (680, 610, 820),
+            400_000: (860, 750, 970),
+            500_000: (1040, 900, 1240),
+            600_000: (1220, 1110, 1320),
+            800_000: (1510, 1430, 1650),
+            1_000_000: (1830, 1690, 1960),
+        },
     },
     "Hopper:3x1": {
-        "happo": {100_000: 270, 200_000: 370, 300_000: 600, 500_000: 1030},
-        "mappo": {100_000: 270, 200_000: 360, 300_000: 470, 500_000: 820},
+        "happo": {
+            100_000: (260, 240, 310),
+            200_000: (340, 290, 500),
+            300_000: (530, 400, 740),
+            400_000: (760, 480, 1170),
+            500_000: (960, 460, 1510),
+            600_000: (1260, 760, 1880),
+            800_000: (1750, 1150, 2610),
+            1_000_000: (2200, 1980, 2980),
+        },
+        "mappo": {
+            400_000: (440, 430, 500),
+            500_000: (530, 470, 640),
+            600_000: (660, 560, 870),
+            800_000: (1170, 960, 1430),
+            1_000_000: (1810, 1520, 2090),
+        },
     },
 }
 
@@ -100,8 +136,7 @@ def parse_task(text: str) -> tuple[str, str]:
     return scenario, conf
 
 
-def harl_reference(task: str, method: str, steps: int) -> float | None:
-    """HARL's return at ``steps``, linearly between the points read off its plot (else None)."""
+def _harl_interpolated(task: str, method: str, steps: int) -> tuple[float, ...] | None:
     curve = HARL_CURVES.get(task, {}).get(method)
     if not curve:
         return None
@@ -111,17 +146,34 @@ def harl_reference(task: str, method: str, steps: int) -> float | None:
     for lo, hi in zip(xs, xs[1:], strict=False):
         if lo <= steps <= hi:
             w = (steps - lo) / (hi - lo)
-            return (1 - w) * curve[lo] + w * curve[hi]
-    return float(curve[xs[0]])
+            return tuple((1 - w) * a + w * b for a, b in zip(curve[lo], curve[hi], strict=True))
+    return tuple(float(v) for v in curve[xs[0]])
+
+
+def harl_reference(task: str, method: str, steps: int) -> float | None:
+    """HARL's line at ``steps``, linearly between the points read off its figure (else None).
+
+    Example:
+        >>> harl_reference("Hopper:3x1", "happo", 450_000)
+        860.0
+    """
+    point = _harl_interpolated(task, method, steps)
+    return None if point is None else point[0]
+
+
+def harl_band(task: str, method: str, steps: int) -> tuple[float, float] | None:
+    """HARL's shaded spread ``(low, high)`` at ``steps``, interpolated as the line (else None)."""
+    point = _harl_interpolated(task, method, steps)
+    return None if point is None else (point[1], point[2])
 
 
 def harl_nearest(task: str, method: str, steps: int) -> tuple[int, float] | None:
-    """HARL's plotted point nearest to ``steps``: ``(its steps, its return)`` (else None)."""
+    """HARL's point nearest to ``steps``: ``(its steps, its line)`` (else None)."""
     curve = HARL_CURVES.get(task, {}).get(method)
     if not curve:
         return None
     nearest = min(curve, key=lambda s: abs(s - steps))
-    return nearest, float(curve[nearest])
+    return nearest, float(curve[nearest][0])
 
 
 #: The actors' standard deviation: HARL's ``0.5 sigmoid(p)`` from ``p = 1`` (its
@@ -229,6 +281,7 @@ def train(task: str, method: str, args) -> dict:
         "eval_episodes": args.eval_episodes,
         "train_return": sum(last) / len(last) if last else math.nan,
         "harl": harl_reference(task, method, frames),
+        "harl_band": harl_band(task, method, frames),
         "harl_nearest": harl_nearest(task, method, frames),
         "train_s": round(train_s, 1),
         "hyperparameters": tuned,
@@ -241,12 +294,14 @@ def table(rows: list[dict]) -> str:
     """The markdown table: our returns beside HARL's at the same step count."""
     lines = [
         "| task | method | steps | ours: eval return (mean +- std) | ours: training return "
-        "| HARL (-v2, read off its plot) | train s |",
+        "| HARL (-v2, line [band], read off its figure) | train s |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r["harl"] is not None:
-            harl = f"~{r['harl']:.0f}"
+            harl = f"{r['harl']:.0f}"
+            if r.get("harl_band") is not None:
+                harl += " [{:.0f}, {:.0f}]".format(*r["harl_band"])
         elif r["harl_nearest"] is not None:  # outside the plotted range: its nearest point
             at, value = r["harl_nearest"]
             harl = f"~{value:.0f} at {at // 1000}k (its nearest point)"

@@ -62,15 +62,21 @@ def test_benchmark_task_argument_lists_the_tasks(benchmark, capsys):
     assert "its partitions are ['3x1']" in capsys.readouterr().err
 
 
-def test_harl_reference_interpolates_between_the_points_read_off_the_plot(benchmark):
+def test_harl_reference_interpolates_between_the_points_read_off_the_figure(benchmark):
     curve = benchmark.HARL_CURVES["HalfCheetah:2x3"]["happo"]
-    assert benchmark.harl_reference("HalfCheetah:2x3", "happo", 200_000) == curve[200_000]
+    assert benchmark.harl_reference("HalfCheetah:2x3", "happo", 200_000) == curve[200_000][0]
     mid = benchmark.harl_reference("HalfCheetah:2x3", "happo", 250_000)
-    assert mid == pytest.approx((curve[200_000] + curve[300_000]) / 2)
+    assert mid == pytest.approx((curve[200_000][0] + curve[300_000][0]) / 2)
+    low, high = benchmark.harl_band("HalfCheetah:2x3", "happo", 250_000)
+    assert low == pytest.approx((curve[200_000][1] + curve[300_000][1]) / 2)
+    assert low < mid < high
     assert benchmark.harl_reference("HalfCheetah:2x3", "happo", 10_000_000) is None
     assert benchmark.harl_reference("Walker2d:2x3", "happo", 200_000) is None
-    assert benchmark.harl_reference("Hopper:3x1", "mappo", 40_000) is None  # before its first
-    assert benchmark.harl_nearest("Hopper:3x1", "mappo", 40_000) == (100_000, 270.0)
+    assert benchmark.harl_reference("Hopper:3x1", "mappo", 200_000) is None  # before its first
+    assert benchmark.harl_nearest("Hopper:3x1", "mappo", 200_000) == (400_000, 440.0)
+    for task in benchmark.HARL_CURVES.values():  # every point: its line inside its band
+        for points in task.values():
+            assert all(lo <= line <= hi for line, lo, hi in points.values())
 
 
 @needs_mamujoco
@@ -127,6 +133,39 @@ def test_batched_env_steps_as_mamujoco_does():
         np.testing.assert_allclose(nxt["agents", "reward"][0, :, 0], [rew[a] for a in agents])
         np.testing.assert_allclose(nxt["state"][0], raw.state(), rtol=1e-5)
         td = env.step_mdp(td)
+
+
+@needs_mamujoco
+def test_batched_env_matches_mamujoco_through_falls_and_resets():
+    """Step for step with gymnasium-robotics' own envs, across Hopper's falls (terminations)
+    and the automatic resets after them: the same states, rewards and end flags."""
+    from gymnasium_robotics import mamujoco_v1
+
+    n = 2
+    env = make_mamujoco_env("Hopper", "3x1", num_envs=n, seed=3, backend="batched")
+    raws = [mamujoco_v1.parallel_env("Hopper", "3x1") for _ in range(n)]
+    for i, raw in enumerate(raws):
+        raw.reset(seed=3 + i)
+    agents = raws[0].possible_agents
+    td = env.reset()
+    rng = np.random.default_rng(0)
+    falls = 0
+    for _ in range(200):
+        action = rng.uniform(-1, 1, (n, 3, 1)).astype(np.float32)
+        td["agents", "action"] = torch.from_numpy(action)
+        out, td = env.step_and_maybe_reset(td)
+        for i, raw in enumerate(raws):
+            _, rew, term, trunc, _ = raw.step({a: action[i, k] for k, a in enumerate(agents)})
+            nxt = out["next"][i]
+            np.testing.assert_allclose(nxt["state"], raw.state(), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(nxt["agents", "reward"][:, 0], [rew[a] for a in agents])
+            assert bool(nxt["terminated"]) == any(term.values())
+            assert bool(nxt["truncated"]) == (any(trunc.values()) and not any(term.values()))
+            if any(term.values()) or any(trunc.values()):
+                falls += bool(nxt["terminated"])
+                raw.reset()  # the env reset env i from its own RNG; so does this one
+                np.testing.assert_allclose(td["state"][i], raw.state(), rtol=1e-5, atol=1e-6)
+    assert falls >= 5  # random actions topple the hopper within tens of steps
 
 
 @needs_mamujoco
