@@ -9,10 +9,12 @@ own applies to every run (``--team hetero``, ``--total-frames``, ...):
     python benchmarks/split_sweep.py --team hetero --seeds 0 1 2 --num-threads 1
     python benchmarks/split_sweep.py --shares 0.2 0.5 0.8 --seeds 0 --total-frames 1500000
     python benchmarks/split_sweep.py --table-only --out-dir runs/split_sweep
+    python benchmarks/split_sweep.py --table-only --out-dir runs/split_sweep --export DIR
 
 Arms and their run directories (``OUT/<arm>_s<seed>``, resumable as in
 ``recipes/compare.py``: a done run is reused, a killed one resumes, ``--table-only``
-trains nothing and builds the table from the directories found):
+trains nothing and builds the table from the directories found; ``--export DIR`` copies
+each run's record, JSON only, and the table into ``DIR``, as ``recipes/compare.py`` does):
 
 - ``fixed<s>`` (``fixed0.10`` ...): ``safe_happo`` with ``--fixed-shares s 1-s``;
 - ``uca``: the uniform split, which is the share 0.5 (a share of 0.5 in ``--shares`` is
@@ -46,6 +48,7 @@ from torchrl_collab.comparison import (
     RunMismatch,
     RunNotReady,
     collect_runs,
+    export_runs,
     find_runs,
     format_interval,
     interval_estimates,
@@ -141,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--f-last", type=int, default=10, help="training iterations F and EI's share are read over"
+    )
+    parser.add_argument(
+        "--export",
+        default=None,
+        metavar="DIR",
+        help="also copy each run's record (its JSON files, no checkpoint) and the table into DIR, "
+        "where --table-only --out-dir DIR builds the same table",
     )
     parser.add_argument("--bootstrap-reps", type=int, default=2000)
     parser.add_argument("--confidence", type=float, default=0.95)
@@ -388,6 +398,14 @@ def main(argv=None):
     plot_split_sweep(
         data, out_dir / "split_sweep.png", title=f"{any_run.get('scene', '')} split sweep"
     )
+    if ours.export:
+        count = export_runs(
+            results,
+            ours.export,
+            table_dir=out_dir,
+            table_files=("split_sweep.md", "split_sweep.json", "split_sweep.png"),
+        )
+        print(f"records of {count} runs exported to {ours.export}")
     return data
 
 

@@ -50,7 +50,7 @@ from torchrl_collab.comparison import (
     RunNotReady,
     collect_runs,
     curve_band,
-    export_record,
+    export_runs,
     find_runs,
     format_interval,
     interval_estimates,
@@ -358,19 +358,14 @@ def main(argv=None):
             f"({100 * ours.confidence:g} % interval shaded)",
         )
     if ours.export:
-        export(results, out_dir, Path(ours.export))
+        count = export_runs(
+            results,
+            ours.export,
+            table_dir=out_dir,
+            table_files=("table2.md", "table2.json", "fig2_training_curves.png"),
+        )
+        print(f"records of {count} runs exported to {ours.export}")
     return data["methods"]
-
-
-def export(results: dict[str, dict[int, dict]], out_dir: Path, dest: Path) -> None:
-    """The runs' records and the table files, copied to ``dest``."""
-    for runs in results.values():
-        for summary in runs.values():
-            export_record(summary["run_dir"], dest)
-    for name in ("table2.md", "table2.json", "fig2_training_curves.png"):
-        if (out_dir / name).is_file() and out_dir.resolve() != dest.resolve():
-            (dest / name).write_bytes((out_dir / name).read_bytes())
-    print(f"records of {sum(map(len, results.values()))} runs exported to {dest}")
 
 
 if __name__ == "__main__":

@@ -96,3 +96,23 @@ def test_a_tiny_sweep_trains_resumably_and_writes_its_table_and_figure(
     table = sweep.main(["--table-only", "--out-dir", str(out), "--bootstrap-reps", "50"])
     assert calls == [] and json.dumps(again["arms"]) == json.dumps(saved["arms"])
     assert table["arms"]["fixed0.30"]["arrival_rate"] == saved["arms"]["fixed0.30"]["arrival_rate"]
+    # the records alone (JSON, no checkpoints) rebuild the same table
+    records = tmp_path / "records"
+    sweep.main(
+        ["--table-only", "--out-dir", str(out), "--bootstrap-reps", "50", "--export", str(records)]
+    )
+    assert {p.name for p in records.iterdir()} == {
+        "fixed0.30_s0",
+        "uca_s0",
+        "ei_s0",
+        "split_sweep.md",
+        "split_sweep.json",
+        "split_sweep.png",
+    }
+    assert not list(records.glob("*/checkpoint.pt"))
+    rebuilt = sweep.main(["--table-only", "--out-dir", str(records), "--bootstrap-reps", "50"])
+    for arm, entry in table["arms"].items():
+        assert rebuilt["arms"][arm]["arrival_rate"] == entry["arrival_rate"]
+        assert rebuilt["arms"][arm]["F"]["estimate"] == pytest.approx(entry["F"]["estimate"])
+    (kept,), (full,) = rebuilt["ei"]["share_history"], table["ei"]["share_history"]
+    assert kept["frames"] == full["frames"] and kept["share"] == pytest.approx(full["share"])

@@ -63,6 +63,7 @@ __all__ = [
     "check_same_experiment",
     "collect_runs",
     "export_record",
+    "export_runs",
     "load_history",
     "load_run_config",
     "select_runs",
@@ -316,6 +317,31 @@ def export_record(run_dir: str | Path, dest: str | Path) -> Path:
             (out / name).write_bytes((run_dir / name).read_bytes())
     (out / HISTORY).write_text(json.dumps(history, separators=(",", ":")) + "\n")
     return out
+
+
+def export_runs(
+    results: Mapping[str, Mapping[int, Mapping]],
+    dest: str | Path,
+    *,
+    table_dir: str | Path | None = None,
+    table_files: Sequence[str] = (),
+) -> int:
+    """Export every run of ``results`` (``{arm: {seed: summary}}``, each summary naming its
+    ``run_dir``) with :func:`export_record`, and copy the ``table_files`` found in
+    ``table_dir`` beside them, so that the table can be rebuilt from ``dest`` alone.
+    Returns the number of runs exported.
+    """
+    dest = Path(dest)
+    count = 0
+    for runs in results.values():
+        for summary in runs.values():
+            export_record(summary["run_dir"], dest)
+            count += 1
+    if table_dir is not None and Path(table_dir).resolve() != dest.resolve():
+        for name in table_files:
+            if (Path(table_dir) / name).is_file():
+                (dest / name).write_bytes((Path(table_dir) / name).read_bytes())
+    return count
 
 
 def find_runs(out_dir: str | Path) -> dict[tuple[str, int], Path]:
