@@ -19,10 +19,14 @@ each run's record, JSON only, and the table into ``DIR``, as ``recipes/compare.p
 - ``fixed<s>`` (``fixed0.10`` ...): ``safe_happo`` with ``--fixed-shares s 1-s``;
 - ``uca``: the uniform split, which is the share 0.5 (a share of 0.5 in ``--shares`` is
   this run, not trained twice);
-- ``ei``: ``safe_happo`` as it is, EI allocation (``--no-ei`` leaves it out).
+- ``ei``: ``safe_happo`` as it is, EI allocation (``--no-ei`` leaves it out);
+- ``ei_w<w2>`` (``--ei-cost-weights 10`` gives ``ei_w10``): EI whose objective weighs the
+  cost by ``w2`` instead (``--cost-weight``), the other arms as they are.
 
 For two-robot teams. Per arm it reports ``F = w1 J_R - w2 J_C`` (the allocator's
-objective: its mean over the last ``--f-last`` training iterations of each seed) and
+objective, recomputed from each iteration's logged ``J_R`` and ``J_C`` so that every arm
+is scored with the same weights: one column per cost weight in the sweep; its mean over
+the last ``--f-last`` training iterations of each seed) and
 the Table II figures of the final evaluation, each with a 95 % stratified-bootstrap
 interval over seeds (and iterations or trials within each seed: rliable, as
 ``torchrl_collab.comparison``); for EI its share of agent 0 over training and at the end
@@ -82,12 +86,36 @@ def arm_name(share: float) -> str:
     return "uca" if abs(share - 0.5) < 1e-9 else f"fixed{share:.2f}"
 
 
+#: The cost weight ``w2`` of TrainConfig's objective: its EI arm is ``ei``.
+DEFAULT_COST_WEIGHT = TrainConfig().cost_weight
+
+
+def ei_arm_name(cost_weight: float) -> str:
+    """The EI arm whose objective weighs the cost by ``cost_weight``.
+
+    Examples:
+        >>> ei_arm_name(1.0), ei_arm_name(10.0), ei_arm_name(2.5)
+        ('ei', 'ei_w10', 'ei_w2.5')
+    """
+    return "ei" if cost_weight == DEFAULT_COST_WEIGHT else f"ei_w{cost_weight:g}"
+
+
+def is_ei_arm(arm: str) -> bool:
+    return arm == "ei" or arm.startswith("ei_w")
+
+
+def _cost_weight_of_name(arm: str) -> float:
+    return DEFAULT_COST_WEIGHT if arm == "ei" else float(arm.removeprefix("ei_w"))
+
+
 def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
-    """The config of an arm: ``uca``, ``ei`` (safe_happo) or a fixed split of ``share``."""
+    """The config of an arm: ``uca``, an EI arm (safe_happo) or a fixed split of ``share``."""
     if arm == "uca":
         return dataclasses.replace(base, method="uca", fixed_shares=())
-    if arm == "ei":
-        return dataclasses.replace(base, method="safe_happo", fixed_shares=())
+    if is_ei_arm(arm):
+        return dataclasses.replace(
+            base, method="safe_happo", fixed_shares=(), cost_weight=_cost_weight_of_name(arm)
+        )
     return dataclasses.replace(
         base, method="safe_happo", fixed_shares=(share, round(1.0 - share, 12))
     )
@@ -107,17 +135,19 @@ def arm_of(config: TrainConfig) -> str:
     Examples:
         >>> arm_of(TrainConfig(fixed_shares=(0.3, 0.7))), arm_of(TrainConfig(method="uca"))
         ('fixed0.30', 'uca')
-        >>> arm_of(TrainConfig()), arm_of(TrainConfig(method="mappo"))
-        ('ei', 'mappo')
+        >>> arm_of(TrainConfig()), arm_of(TrainConfig(cost_weight=10.0))
+        ('ei', 'ei_w10')
+        >>> arm_of(TrainConfig(method="mappo"))
+        'mappo'
     """
     if config.method not in ("safe_happo", "uca"):
         return config.method
     share = arm_share(config)
-    return "ei" if share is None else arm_name(share)
+    return ei_arm_name(config.cost_weight) if share is None else arm_name(share)
 
 
 def is_sweep_arm(arm: str) -> bool:
-    return arm in ("ei", "uca") or arm.startswith("fixed")
+    return arm == "uca" or arm.startswith("fixed") or is_ei_arm(arm)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,6 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--ei", action=argparse.BooleanOptionalAction, default=True, help="train the EI arm"
+    )
+    parser.add_argument(
+        "--ei-cost-weights",
+        nargs="+",
+        type=float,
+        default=(),
+        metavar="W2",
+        help="also train EI with these cost weights w2 of its objective (arms ei_w<W2>)",
     )
     parser.add_argument("--out-dir", default="runs/split_sweep")
     parser.add_argument(
@@ -170,6 +208,9 @@ def check_args(parser: argparse.ArgumentParser, ours, rest: list[str]) -> None:
             parser.error(f"--seeds must be >= 0, got {[s for s in ours.seeds if s < 0]}")
         if len(set(ours.seeds)) != len(ours.seeds):
             parser.error(f"--seeds has duplicates: {ours.seeds}")
+    weights = list(ours.ei_cost_weights)
+    if any(not (w >= 0 and np.isfinite(w)) for w in weights) or len(set(weights)) < len(weights):
+        parser.error(f"--ei-cost-weights must be distinct finite numbers >= 0, got {weights}")
     for name in ("f_last", "bootstrap_reps"):
         if getattr(ours, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(ours, name)}")
@@ -181,16 +222,20 @@ def check_args(parser: argparse.ArgumentParser, ours, rest: list[str]) -> None:
             parser.error(f"{flag} is set per run by split_sweep.py: use {PER_RUN_FLAGS[flag]}")
 
 
-def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict[str, float | None]]:
-    """``({arm: {seed: summary}}, {arm: share})``: trained, resumed, reused or found."""
+def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
+    """``({arm: {seed: summary}}, {arm: share}, {arm: config of its first seed})``: trained,
+    resumed, reused or found."""
     requested = None
     if rest or not ours.table_only:
         requested = parse_config(rest, description=__doc__, defaults=TrainConfig())
     shares = list(ours.shares or DEFAULT_SHARES)
     arms = {arm_name(s): s for s in sorted(shares)}
     arms.setdefault("uca", 0.5)
+    main_weight = requested.cost_weight if requested is not None else DEFAULT_COST_WEIGHT
     if ours.ei:
-        arms["ei"] = None
+        arms[ei_arm_name(main_weight)] = None
+    for weight in ours.ei_cost_weights:
+        arms[ei_arm_name(weight)] = None
     if ours.table_only:
         found = {k: v for k, v in find_runs(out_dir).items() if is_sweep_arm(k[0])}
         if not found:
@@ -198,7 +243,7 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict[str, float
         names = list(arms) if ours.shares is not None else None
         planned = select_runs(found, names, ours.seeds)
         if ours.shares is None and not ours.ei:
-            planned = {k: v for k, v in planned.items() if k[0] != "ei"}
+            planned = {k: v for k, v in planned.items() if not is_ei_arm(k[0])}
     else:
         seeds = ours.seeds or [0]
         planned = {(a, s): out_dir / run_dir_name(a, s) for a in arms for s in seeds}
@@ -218,15 +263,16 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict[str, float
                 f"{list(config.fixed_shares)}) trains the arm {arm_of(config)!r}, not {arm!r}"
             )
     results = collect_runs(
-        configs, train=not ours.table_only, arm_fields=("method", "fixed_shares")
+        configs, train=not ours.table_only, arm_fields=("method", "fixed_shares", "cost_weight")
     )
-    return results, {arm: arm_share(configs[(arm, s)]) for arm, s in configs}
+    first = {arm: configs[(arm, s)] for arm, s in reversed(list(configs))}
+    return results, {arm: arm_share(c) for arm, c in first.items()}, first
 
 
 def _share_of_name(arm: str) -> float | None:
     if arm.startswith("fixed"):
         return float(arm.removeprefix("fixed"))
-    return 0.5 if arm == "uca" else None
+    return 0.5 if arm == "uca" else None  # EI arms: no fixed share
 
 
 def histories(runs: dict[int, dict]) -> dict[int, list[dict]]:
@@ -244,12 +290,62 @@ def last_values(history: list[dict], key: str, last: int) -> list[float]:
     return [row[key] for row in history if key in row][-last:]
 
 
-def sweep(results, shares, *, f_last: int, reps: int, confidence: float, seed: int) -> dict:
-    """The sweep's table: per arm F and the Table II figures with intervals, EI's shares,
-    the oracle."""
+def objective_values(
+    history: list[dict], reward_weight: float, cost_weight: float, last: int
+) -> list[float]:
+    """``F = w1 J_R - w2 J_C`` of the last ``last`` iterations that fed the allocator (those
+    that logged ``allocator/objective``), from their logged ``J_R`` and ``J_C``.
+
+    Examples:
+        >>> rows = [{"J_R": 10.0, "J_C": 1.0}, {"J_R": 10.0, "J_C": 2.0, "allocator/objective": 8.0}]
+        >>> objective_values(rows, 1.0, 1.0, 5), objective_values(rows, 1.0, 10.0, 5)
+        ([8.0], [-10.0])
+    """
+    rows = [r for r in history if "allocator/objective" in r and "J_R" in r and "J_C" in r]
+    return [reward_weight * r["J_R"] - cost_weight * r["J_C"] for r in rows][-last:]
+
+
+def weight_label(cost_weight: float) -> str:
+    return f"{cost_weight:g}"
+
+
+def _ei_summary(histories: dict[int, list[dict]], f_last: int, options: dict) -> dict:
+    finals = [last_values(h, "share/0", f_last) for h in histories.values()]
+    length = min((len(v) for v in finals), default=0)
+    final = {"estimate": None, "ci_low": None, "ci_high": None}
+    if length:
+        matrix = np.array([v[-length:] for v in finals], dtype=float).T
+        final = interval_estimates({"ei": matrix}, "share", **options)["ei"]
+    return {
+        "final_share": final,
+        "share_history": [
+            {
+                "seed": s,
+                "frames": [r["frames"] for r in h if "share/0" in r],
+                "share": [r["share/0"] for r in h if "share/0" in r],
+            }
+            for s, h in histories.items()
+        ],
+    }
+
+
+def sweep(
+    results,
+    shares,
+    *,
+    f_last: int,
+    reps: int,
+    confidence: float,
+    seed: int,
+    reward_weight: float = 1.0,
+    cost_weights: tuple[float, ...] = (DEFAULT_COST_WEIGHT,),
+) -> dict:
+    """The sweep's table: per arm F (at every cost weight of ``cost_weights``, the first
+    being the sweep's own) and the Table II figures with intervals, EI's shares, the oracle."""
     options = dict(reps=reps, confidence=confidence, seed=seed)
-    order = sorted(results, key=lambda a: (shares[a] is None, shares[a] or 0.0))
-    out = {"arms": {}, "ei": None, "oracle": None}
+    order = sorted(results, key=lambda a: (shares[a] is None, shares[a] or 0.0, a))
+    out = {"arms": {}, "ei": None, "ei_arms": {}, "oracle": None}
+    out["objective"] = {"reward_weight": reward_weight, "cost_weights": list(cost_weights)}
     logged = {arm: histories(results[arm]) for arm in order}
     for arm in order:
         runs = [results[arm][s] for s in sorted(results[arm])]
@@ -257,13 +353,19 @@ def sweep(results, shares, *, f_last: int, reps: int, confidence: float, seed: i
         for metric in METRICS:
             matrix = outcome_matrix(runs, metric)
             entry[metric] = interval_estimates({arm: matrix}, metric, **options)[arm]
-        values = [last_values(h, "allocator/objective", f_last) for h in logged[arm].values()]
-        length = min((len(v) for v in values), default=0)
-        if length:  # [last iterations, seeds]
-            f_matrix = np.array([v[-length:] for v in values], dtype=float).T
-            entry["F"] = interval_estimates({arm: f_matrix}, "F", **options)[arm]
-        else:
-            entry["F"] = {"estimate": None, "ci_low": None, "ci_high": None}
+        entry["F_by_cost_weight"] = {}
+        for weight in cost_weights:
+            values = [
+                objective_values(h, reward_weight, weight, f_last) for h in logged[arm].values()
+            ]
+            length = min((len(v) for v in values), default=0)
+            estimate = {"estimate": None, "ci_low": None, "ci_high": None}
+            if length:  # [last iterations, seeds]
+                f_matrix = np.array([v[-length:] for v in values], dtype=float).T
+                estimate = interval_estimates({arm: f_matrix}, "F", **options)[arm]
+            entry["F_by_cost_weight"][weight_label(weight)] = estimate
+            if weight == cost_weights[0]:
+                entry["F"], main_values = estimate, values
         entry["per_seed"] = [
             {
                 "seed": s,
@@ -271,29 +373,13 @@ def sweep(results, shares, *, f_last: int, reps: int, confidence: float, seed: i
                 "F": float(np.mean(v)) if v else None,
                 "train_time_s": results[arm][s].get("train_time_s"),
             }
-            for s, v in zip(sorted(results[arm]), values, strict=True)
+            for s, v in zip(sorted(results[arm]), main_values, strict=True)
         ]
         entry["train_time_s_total"] = sum(r.get("train_time_s") or 0.0 for r in runs)
         out["arms"][arm] = entry
-    if "ei" in results:
-        ei_runs = logged["ei"]
-        finals = [last_values(h, "share/0", f_last) for h in ei_runs.values()]
-        length = min((len(v) for v in finals), default=0)
-        final = {"estimate": None, "ci_low": None, "ci_high": None}
-        if length:
-            matrix = np.array([v[-length:] for v in finals], dtype=float).T
-            final = interval_estimates({"ei": matrix}, "share", **options)["ei"]
-        out["ei"] = {
-            "final_share": final,
-            "share_history": [
-                {
-                    "seed": s,
-                    "frames": [r["frames"] for r in h if "share/0" in r],
-                    "share": [r["share/0"] for r in h if "share/0" in r],
-                }
-                for s, h in ei_runs.items()
-            ],
-        }
+        if is_ei_arm(arm):
+            out["ei_arms"][arm] = _ei_summary(logged[arm], f_last, options)
+    out["ei"] = out["ei_arms"].get("ei")
     out["oracle"] = oracle(results, out["arms"], **options)
     out["compute"] = {
         "train_time_s_total": sum(a["train_time_s_total"] for a in out["arms"].values())
@@ -322,7 +408,7 @@ def oracle(results, arms: dict, **options) -> dict | None:
     out = {"arm": best, "share": arms[best]["share"], "by": "arrival %, collisions, F"}
     spread = [arms[a]["arrival_rate"]["estimate"] or 0.0 for a in fixed]
     out["arrival_spread"] = max(spread) - min(spread)
-    for other in ("uca", "ei"):
+    for other in ("uca", *sorted(a for a in results if is_ei_arm(a))):
         if other not in results or other == best:
             continue
         seeds = sorted(set(results[best]) & set(results[other]))
@@ -340,17 +426,26 @@ def oracle(results, arms: dict, **options) -> dict | None:
 
 
 def markdown(data: dict) -> str:
+    weights = [weight_label(w) for w in data["objective"]["cost_weights"]]
+    w1 = data["objective"]["reward_weight"]
+    f_heads = " | ".join(f"F, w2 = {w}" for w in weights)
     lines = [
-        "| arm | share of agent 0 | seeds | F (last iterations) | Collision % | Arrival % | "
+        f"F = w1 J_R - w2 J_C with w1 = {w1:g}, over the last iterations of each seed.",
+        "",
+        f"| arm | share of agent 0 | seeds | {f_heads} | Collision % | Arrival % | "
         "Straightness | Time s |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|" + "---|" * len(weights) + "---|---|---|---|",
     ]
     for arm, e in data["arms"].items():
         share = "EI" if e["share"] is None else f"{e['share']:.2f}"
-        if arm == "ei" and data["ei"] and data["ei"]["final_share"]["estimate"] is not None:
-            share = f"EI, final {format_interval(data['ei']['final_share'], 2)}"
-        cells = " | ".join(format_interval(e[k], DIGITS[k]) for k in ("F", *METRICS))
-        lines.append(f"| {arm} | {share} | {len(e['seeds'])} | {cells} |")
+        ei = data["ei_arms"].get(arm)
+        if ei and ei["final_share"]["estimate"] is not None:
+            share = f"EI, final {format_interval(ei['final_share'], 2)}"
+        f_cells = " | ".join(
+            format_interval(e["F_by_cost_weight"][w], DIGITS["F"]) for w in weights
+        )
+        cells = " | ".join(format_interval(e[k], DIGITS[k]) for k in METRICS)
+        lines.append(f"| {arm} | {share} | {len(e['seeds'])} | {f_cells} | {cells} |")
     best = data["oracle"]
     if best:
         lines += [
@@ -358,7 +453,7 @@ def markdown(data: dict) -> str:
             f"Oracle (best fixed split by {best['by']}): {best['arm']}, "
             f"arrival spread over the fixed splits {best['arrival_spread']:.1f} % points.",
         ]
-        for other in ("uca", "ei"):
+        for other in ("uca", *data["ei_arms"]):
             entry = best.get(f"{other}_minus_oracle")
             if entry:
                 lines.append(
@@ -377,12 +472,18 @@ def main(argv=None):
         parser, argv, description=__doc__, check_args=check_args
     )
     try:
-        results, shares = collect(ours, rest, out_dir)
+        results, shares, configs = collect(ours, rest, out_dir)
     except (RunMismatch, RunNotReady, FileNotFoundError, ValueError) as err:
         parser.error(str(err))
+    # F of every arm at the sweep's own weights (its fixed arms'), then at each EI arm's
+    fixed = [c for a, c in configs.items() if not is_ei_arm(a)] or list(configs.values())
+    weights = [fixed[0].cost_weight]
+    weights += sorted({c.cost_weight for c in configs.values()} - set(weights))
     data = sweep(
         results,
         shares,
+        reward_weight=fixed[0].reward_weight,
+        cost_weights=tuple(weights),
         f_last=ours.f_last,
         reps=ours.bootstrap_reps,
         confidence=ours.confidence,

@@ -57,6 +57,8 @@ def test_arms_and_their_configs(sweep):
         (["--seeds", "0", "0"], "--seeds has duplicates"),
         (["--fixed-shares", "0.3", "0.7"], "--fixed-shares is set per run"),
         (["--f-last", "0"], "--f-last must be >= 1"),
+        (["--ei-cost-weights", "-1"], "--ei-cost-weights must be distinct finite numbers >= 0"),
+        (["--ei-cost-weights", "5", "5"], "--ei-cost-weights must be distinct"),
     ],
 )
 def test_bad_input(sweep, args, message, capsys, tmp_path):
@@ -77,8 +79,18 @@ def test_a_tiny_sweep_trains_resumably_and_writes_its_table_and_figure(
     sweep, tmp_path, monkeypatch, read_json
 ):
     out = tmp_path / "sweep"
-    data = sweep.main(["--shares", "0.3", "0.5", "--seeds", "0", "--out-dir", str(out)] + TINY)
-    assert list(data["arms"]) == ["fixed0.30", "uca", "ei"]
+    args = ["--shares", "0.3", "0.5", "--seeds", "0", "--ei-cost-weights", "10"]
+    data = sweep.main(args + ["--out-dir", str(out)] + TINY)
+    assert list(data["arms"]) == ["fixed0.30", "uca", "ei", "ei_w10"]
+    assert read_json(out / "ei_w10_s0" / "config.json")["cost_weight"] == 10.0
+    # F is recomputed from J_R and J_C: at the sweep's weights it is the logged objective
+    logged = comparison.load_history(out / "uca_s0")
+    objective = [r["allocator/objective"] for r in logged if "allocator/objective" in r]
+    assert data["arms"]["uca"]["F"]["estimate"] == pytest.approx(sum(objective) / len(objective))
+    f_uca = data["arms"]["uca"]["F_by_cost_weight"]
+    assert set(f_uca) == {"1", "10"} and f_uca["10"]["estimate"] < f_uca["1"]["estimate"]
+    assert set(data["ei_arms"]) == {"ei", "ei_w10"} and data["ei"] == data["ei_arms"]["ei"]
+    assert "ei_w10_minus_oracle" in data["oracle"] or data["oracle"]["arm"] == "ei_w10"
     assert data["arms"]["fixed0.30"]["share"] == 0.3 and data["arms"]["ei"]["share"] is None
     assert data["arms"]["uca"]["F"]["estimate"] is not None  # logged in the second iteration
     history = data["ei"]["share_history"][0]
@@ -86,13 +98,13 @@ def test_a_tiny_sweep_trains_resumably_and_writes_its_table_and_figure(
     assert 0.0 < data["ei"]["final_share"]["estimate"] < 1.0
     assert data["oracle"]["arm"] in ("fixed0.30", "uca")
     saved = read_json(out / "split_sweep.json")
-    assert set(saved["arms"]) == {"fixed0.30", "uca", "ei"}
+    assert set(saved["arms"]) == {"fixed0.30", "uca", "ei", "ei_w10"}
     assert (out / "split_sweep.png").stat().st_size > 2000 and (out / "split_sweep.md").is_file()
     assert read_json(out / "fixed0.30_s0" / "config.json")["fixed_shares"] == [0.3, 0.7]
     # again, and from the directories alone: nothing is trained
     calls = []
     monkeypatch.setattr(comparison, "train_method", calls.append)
-    again = sweep.main(["--shares", "0.3", "0.5", "--seeds", "0", "--out-dir", str(out)] + TINY)
+    again = sweep.main(args + ["--out-dir", str(out)] + TINY)
     table = sweep.main(["--table-only", "--out-dir", str(out), "--bootstrap-reps", "50"])
     assert calls == [] and json.dumps(again["arms"]) == json.dumps(saved["arms"])
     assert table["arms"]["fixed0.30"]["arrival_rate"] == saved["arms"]["fixed0.30"]["arrival_rate"]
@@ -105,6 +117,7 @@ def test_a_tiny_sweep_trains_resumably_and_writes_its_table_and_figure(
         "fixed0.30_s0",
         "uca_s0",
         "ei_s0",
+        "ei_w10_s0",
         "split_sweep.md",
         "split_sweep.json",
         "split_sweep.png",
@@ -116,3 +129,10 @@ def test_a_tiny_sweep_trains_resumably_and_writes_its_table_and_figure(
         assert rebuilt["arms"][arm]["F"]["estimate"] == pytest.approx(entry["F"]["estimate"])
     (kept,), (full,) = rebuilt["ei"]["share_history"], table["ei"]["share_history"]
     assert kept["frames"] == full["frames"] and kept["share"] == pytest.approx(full["share"])
+
+
+def test_docstring_examples(sweep):
+    import doctest
+
+    result = doctest.testmod(sweep)
+    assert result.attempted >= 6 and result.failed == 0

@@ -359,15 +359,16 @@ def plot_allocation(history: Mapping[str, Sequence], path: str | Path, *, title:
 
 def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Path:
     """The split sweep (``benchmarks/split_sweep.py``): against the share of agent 0,
-    the EI allocator's shares over training (top: one line per seed, frames upwards),
-    then ``F``, collision % and arrival % of each fixed split with its interval (UCA, the
-    share 0.5, marked), and EI at its final share (horizontal bar: that share's
-    interval over seeds).
+    the EI allocator's shares over training (top: one line per seed and EI arm, frames
+    upwards), then ``F``, collision % and arrival % of each fixed split with its interval
+    (UCA, the share 0.5, marked), and each EI arm at its final share (horizontal bar: that
+    share's interval over seeds).
 
     Args:
         sweep: ``{"arms": {arm: {"share": s or None, "F" | "collision_rate" |
-            "arrival_rate": {"estimate", "ci_low", "ci_high"}}}, "ei": {"final_share":
-            {...}, "share_history": [{"seed", "frames", "share"}]}}``.
+            "arrival_rate": {"estimate", "ci_low", "ci_high"}}}, "ei_arms": {arm:
+            {"final_share": {...}, "share_history": [{"seed", "frames", "share"}]}}}``
+            (or the one EI arm's entry as ``"ei"``).
         path: the PNG to write.
 
     Examples:
@@ -390,13 +391,16 @@ def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Pa
     fixed = sorted(
         ((a, v) for a, v in arms.items() if v.get("share") is not None), key=lambda x: x[1]["share"]
     )
-    ei = sweep.get("ei") or {}
+    ei_arms = sweep.get("ei_arms") or ({"ei": sweep["ei"]} if sweep.get("ei") else {})
     top = axes[0]
-    for run in ei.get("share_history", []):
-        top.plot(run["share"], run["frames"], lw=0.8, alpha=0.7, label=f"EI, seed {run['seed']}")
+    for arm, ei in ei_arms.items():
+        for run in ei.get("share_history", []):
+            top.plot(
+                run["share"], run["frames"], lw=0.8, alpha=0.7, label=f"{arm}, seed {run['seed']}"
+            )
     top.set(ylabel="frames", title="EI allocator: share of agent 0 over training")
-    if ei.get("share_history"):
-        top.legend(fontsize=7)
+    if any(ei.get("share_history") for ei in ei_arms.values()):
+        top.legend(fontsize=6, ncol=2)
 
     def interval(entry):
         e = entry.get("estimate")
@@ -406,7 +410,7 @@ def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Pa
 
     panels = (("F", "F = w1 J_R - w2 J_C (end of training)"), ("collision_rate", "collision %"))
     panels += (("arrival_rate", "arrival %"),)
-    final = ei.get("final_share")
+    colours = ("tab:red", "tab:purple", "tab:brown", "tab:pink")
     for ax, (key, label) in zip(axes[1:], panels, strict=True):
         xs, ys, lows, highs = [], [], [], []
         for _, entry in fixed:
@@ -429,8 +433,11 @@ def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Pa
                 capsize=3,
                 label="UCA (0.5)",
             )
-        if "ei" in arms and final and final.get("estimate") is not None:
-            e, lo, hi = interval(arms["ei"].get(key) or {})
+        for k, (arm, ei) in enumerate(ei_arms.items()):
+            final = ei.get("final_share") or {}
+            if arm not in arms or final.get("estimate") is None:
+                continue
+            e, lo, hi = interval(arms[arm].get(key) or {})
             s, s_lo, s_hi = interval(final)
             if e is not None:
                 ax.errorbar(
@@ -439,9 +446,9 @@ def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Pa
                     xerr=[[s - s_lo], [s_hi - s]],
                     yerr=[[e - lo], [hi - e]],
                     fmt="D",
-                    color="tab:red",
+                    color=colours[k % len(colours)],
                     capsize=3,
-                    label="EI (final share)",
+                    label=f"{arm} (final share)",
                 )
         ax.set(ylabel=label)
         ax.grid(alpha=0.3)
