@@ -21,7 +21,9 @@ each run's record, JSON only, and the table into ``DIR``, as ``recipes/compare.p
   this run, not trained twice);
 - ``ei``: ``safe_happo`` as it is, EI allocation (``--no-ei`` leaves it out);
 - ``ei_w<w2>`` (``--ei-cost-weights 10`` gives ``ei_w10``): EI whose objective weighs the
-  cost by ``w2`` instead (``--cost-weight``), the other arms as they are.
+  cost by ``w2`` instead (``--cost-weight``), the other arms as they are; ``ei_k<K>``: EI
+  holding each proposal for ``K`` iterations (``--allocation-period``); both, ``ei_w10_k10``
+  (``--ei-variants w10_k10 k5``: any such arms by their suffix).
 
 For two-robot teams. Per arm it reports ``F = w1 J_R - w2 J_C`` (the allocator's
 objective, recomputed from each iteration's logged ``J_R`` and ``J_C`` so that every arm
@@ -42,6 +44,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -90,22 +93,37 @@ def arm_name(share: float) -> str:
 DEFAULT_COST_WEIGHT = TrainConfig().cost_weight
 
 
-def ei_arm_name(cost_weight: float) -> str:
-    """The EI arm whose objective weighs the cost by ``cost_weight``.
+_EI_ARM = re.compile(r"ei(?:_w(?P<w>[0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?))?(?:_k(?P<k>[0-9]+))?")
+
+
+def ei_arm_name(cost_weight: float, period: int = 1) -> str:
+    """The EI arm whose objective weighs the cost by ``cost_weight`` and that holds each
+    proposal for ``period`` iterations (the defaults leave their part of the name out).
 
     Examples:
-        >>> ei_arm_name(1.0), ei_arm_name(10.0), ei_arm_name(2.5)
-        ('ei', 'ei_w10', 'ei_w2.5')
+        >>> ei_arm_name(1.0), ei_arm_name(10.0), ei_arm_name(2.5, 10), ei_arm_name(1.0, 5)
+        ('ei', 'ei_w10', 'ei_w2.5_k10', 'ei_k5')
     """
-    return "ei" if cost_weight == DEFAULT_COST_WEIGHT else f"ei_w{cost_weight:g}"
+    name = "ei" if cost_weight == DEFAULT_COST_WEIGHT else f"ei_w{cost_weight:g}"
+    return name if period == 1 else f"{name}_k{period}"
+
+
+def parse_ei_arm(arm: str) -> tuple[float, int] | None:
+    """``(cost_weight, period)`` of an EI arm's name, ``None`` for any other name.
+
+    Examples:
+        >>> parse_ei_arm("ei_w10_k10"), parse_ei_arm("ei"), parse_ei_arm("uca")
+        ((10.0, 10), (1.0, 1), None)
+    """
+    match = _EI_ARM.fullmatch(arm)
+    if match is None:
+        return None
+    w, k = match["w"], match["k"]
+    return (DEFAULT_COST_WEIGHT if w is None else float(w), 1 if k is None else int(k))
 
 
 def is_ei_arm(arm: str) -> bool:
-    return arm == "ei" or arm.startswith("ei_w")
-
-
-def _cost_weight_of_name(arm: str) -> float:
-    return DEFAULT_COST_WEIGHT if arm == "ei" else float(arm.removeprefix("ei_w"))
+    return parse_ei_arm(arm) is not None
 
 
 def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
@@ -113,8 +131,13 @@ def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
     if arm == "uca":
         return dataclasses.replace(base, method="uca", fixed_shares=())
     if is_ei_arm(arm):
+        weight, period = parse_ei_arm(arm)
         return dataclasses.replace(
-            base, method="safe_happo", fixed_shares=(), cost_weight=_cost_weight_of_name(arm)
+            base,
+            method="safe_happo",
+            fixed_shares=(),
+            cost_weight=weight,
+            allocation_period=period,
         )
     return dataclasses.replace(
         base, method="safe_happo", fixed_shares=(share, round(1.0 - share, 12))
@@ -135,15 +158,17 @@ def arm_of(config: TrainConfig) -> str:
     Examples:
         >>> arm_of(TrainConfig(fixed_shares=(0.3, 0.7))), arm_of(TrainConfig(method="uca"))
         ('fixed0.30', 'uca')
-        >>> arm_of(TrainConfig()), arm_of(TrainConfig(cost_weight=10.0))
-        ('ei', 'ei_w10')
+        >>> arm_of(TrainConfig()), arm_of(TrainConfig(cost_weight=10.0, allocation_period=5))
+        ('ei', 'ei_w10_k5')
         >>> arm_of(TrainConfig(method="mappo"))
         'mappo'
     """
     if config.method not in ("safe_happo", "uca"):
         return config.method
     share = arm_share(config)
-    return ei_arm_name(config.cost_weight) if share is None else arm_name(share)
+    if share is None:
+        return ei_arm_name(config.cost_weight, config.allocation_period)
+    return arm_name(share)
 
 
 def is_sweep_arm(arm: str) -> bool:
@@ -175,6 +200,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=(),
         metavar="W2",
         help="also train EI with these cost weights w2 of its objective (arms ei_w<W2>)",
+    )
+    parser.add_argument(
+        "--ei-variants",
+        nargs="+",
+        default=(),
+        metavar="SUFFIX",
+        help="also train these EI arms, named by suffix: w<W2> (cost weight), k<K> (each "
+        "proposal held for K iterations), or both, e.g. w10_k10 (arm ei_w10_k10)",
     )
     parser.add_argument("--out-dir", default="runs/split_sweep")
     parser.add_argument(
@@ -211,6 +244,12 @@ def check_args(parser: argparse.ArgumentParser, ours, rest: list[str]) -> None:
     weights = list(ours.ei_cost_weights)
     if any(not (w >= 0 and np.isfinite(w)) for w in weights) or len(set(weights)) < len(weights):
         parser.error(f"--ei-cost-weights must be distinct finite numbers >= 0, got {weights}")
+    for suffix in ours.ei_variants:
+        parsed = parse_ei_arm(f"ei_{suffix}")
+        if parsed is None or parsed[1] < 1 or not np.isfinite(parsed[0]):
+            parser.error(
+                f"--ei-variants: {suffix!r} is not w<W2>, k<K> or w<W2>_k<K> (e.g. w10_k10)"
+            )
     for name in ("f_last", "bootstrap_reps"):
         if getattr(ours, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(ours, name)}")
@@ -231,11 +270,13 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
     shares = list(ours.shares or DEFAULT_SHARES)
     arms = {arm_name(s): s for s in sorted(shares)}
     arms.setdefault("uca", 0.5)
-    main_weight = requested.cost_weight if requested is not None else DEFAULT_COST_WEIGHT
+    main = requested if requested is not None else TrainConfig()
     if ours.ei:
-        arms[ei_arm_name(main_weight)] = None
+        arms[ei_arm_name(main.cost_weight, main.allocation_period)] = None
     for weight in ours.ei_cost_weights:
-        arms[ei_arm_name(weight)] = None
+        arms[ei_arm_name(weight, main.allocation_period)] = None
+    for suffix in ours.ei_variants:
+        arms[ei_arm_name(*parse_ei_arm(f"ei_{suffix}"))] = None
     if ours.table_only:
         found = {k: v for k, v in find_runs(out_dir).items() if is_sweep_arm(k[0])}
         if not found:
@@ -263,7 +304,9 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
                 f"{list(config.fixed_shares)}) trains the arm {arm_of(config)!r}, not {arm!r}"
             )
     results = collect_runs(
-        configs, train=not ours.table_only, arm_fields=("method", "fixed_shares", "cost_weight")
+        configs,
+        train=not ours.table_only,
+        arm_fields=("method", "fixed_shares", "cost_weight", "allocation_period"),
     )
     first = {arm: configs[(arm, s)] for arm, s in reversed(list(configs))}
     return results, {arm: arm_share(c) for arm, c in first.items()}, first

@@ -438,3 +438,64 @@ def test_unknown_acquisition_lists_the_allowed_ones():
     with pytest.raises(ValueError) as info:
         EIAllocator(2, acquisition="EI")
     assert all(name in str(info.value) for name in ACQUISITIONS)
+
+
+# ---------------------------------------------------------------- HeldAllocator
+def test_held_allocator_holds_each_proposal_and_forwards_the_mean():
+    from torchrl_collab.allocation import HeldAllocator
+
+    inner = EIAllocator(2, window=10, min_share=0.1, n_initial=2, seed=0)
+    held = HeldAllocator(inner, period=3)
+    seen, forwarded = [], []
+    for it in range(9):
+        shares = held.propose()
+        seen.append(shares.clone())
+        held.observe(shares, float(it))
+    held.propose()
+    for k in range(3):  # one proposal per block of three iterations
+        block = seen[3 * k : 3 * k + 3]
+        assert all(torch.equal(s, block[0]) for s in block)
+        forwarded.append(float(sum(range(3 * k, 3 * k + 3))) / 3)
+    assert not torch.equal(seen[0], seen[3]) or not torch.equal(seen[3], seen[6])
+    assert held.inner_observations == pytest.approx(forwarded)  # 1, 4, 7
+    assert inner.diagnostics()["observations"] == 3.0
+    assert held.diagnostics()["period"] == 3.0
+
+
+def test_held_allocator_skips_non_finite_objectives_and_checks_its_shares():
+    from torchrl_collab.allocation import HeldAllocator
+
+    held = HeldAllocator(FixedAllocator([0.3, 0.7]), period=2)
+    shares = held.propose()
+    held.observe(shares, float("nan"))  # dropped: does not count towards the period
+    held.observe(shares, 4.0)
+    held.propose()
+    assert held.inner_observations == []
+    held.observe(shares, 6.0)
+    held.propose()
+    assert held.inner_observations == [5.0]
+    with pytest.raises(ValueError, match="observes the shares it holds"):
+        held.observe([0.5, 0.5], 1.0)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="period must be an integer >= 1"):
+            HeldAllocator(FixedAllocator([0.3, 0.7]), period=bad)
+
+
+def test_held_allocator_resumes_mid_period_from_its_state_dict():
+    from torchrl_collab.allocation import HeldAllocator
+
+    def make():
+        return HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=2)
+
+    a, b = make(), make()
+    for it in range(5):  # stops in the middle of a held period
+        a.observe(a.propose(), float(it % 3))
+    b.load_state_dict(a.state_dict())
+    for it in range(5, 11):
+        sa, sb = a.propose(), b.propose()
+        assert torch.equal(sa, sb)
+        a.observe(sa, float(it % 3))
+        b.observe(sb, float(it % 3))
+    assert a.inner_observations == b.inner_observations
+    with pytest.raises(ValueError, match="period"):
+        HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=3).load_state_dict(a.state_dict())

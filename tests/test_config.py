@@ -97,6 +97,7 @@ NON_DEFAULT = dict(
     progress=False,
     cost_limit=2.5,
     allocator_window=4,
+    allocation_period=3,
     acquisition="ei",
     min_share=0.2,
     reward_weight=0.7,
@@ -327,8 +328,11 @@ def _check_method(b, _):
     from torchrl_collab.allocation import EIAllocator, UniformAllocator
     from torchrl_collab.objectives import MACPOUpdate, MAPPOUpdate, SequentialHAPPOUpdate
 
+    def allocator_kind(allocator):  # the EI allocator inside allocation_period's wrapper
+        return type(getattr(allocator, "inner", allocator))
+
     kinds = {
-        m: (type(b(m).update), type(b(m).allocator))
+        m: (type(b(m).update), allocator_kind(b(m).allocator))
         for m in ("safe_happo", "uca", "happo", "mappo", "macpo")
     }
     assert kinds == {
@@ -369,7 +373,7 @@ CHECKS = {
         b("safe_happo").env.base_env._generator.initial_seed() == v
         and b("safe_happo").update.generator.initial_seed() == v
         and b("mappo").update.generator.initial_seed() == v
-        and b("safe_happo").allocator._generator.initial_seed() == v
+        and b("safe_happo").allocator.inner._generator.initial_seed() == v
     ),
     "run_dir": lambda b, v: (
         str(b("safe_happo").trainer.run_dir) == b("safe_happo").config.run_dir
@@ -393,8 +397,12 @@ CHECKS = {
     "cost_limit": lambda b, v: (
         lambda row, budgets: row["d"] == v and float(budgets.sum()) == pytest.approx(v)
     )(*b("uca").budgets_of_one_iteration()),
-    "allocator_window": lambda b, v: b("safe_happo").allocator.window == v,
-    "acquisition": lambda b, v: b("macpo").allocator.acquisition == v,
+    # the EI allocator, inside the HeldAllocator that allocation_period=3 wraps it in
+    "allocator_window": lambda b, v: b("safe_happo").allocator.inner.window == v,
+    "allocation_period": lambda b, v: (
+        b("safe_happo").allocator.period == v and b("macpo").allocator.period == v
+    ),
+    "acquisition": lambda b, v: b("macpo").allocator.inner.acquisition == v,
     "min_share": lambda b, v: b("safe_happo").allocator.min_share == v,
     "reward_weight": lambda b, v: (
         b("safe_happo").allocator.reward_weight == v and b("uca").allocator.reward_weight == v

@@ -47,6 +47,10 @@ def test_arms_and_their_configs(sweep):
     assert sweep.arm_of(sweep.arm_config(base, "uca", 0.5)) == "uca"
     assert sweep.arm_of(sweep.arm_config(base, "ei", None)) == "ei"
     assert sweep.arm_name(0.5) == "uca"  # the uniform split is trained once
+    variant = sweep.arm_config(base, "ei_w10_k5", None)
+    assert (variant.method, variant.cost_weight, variant.allocation_period) == ("safe_happo", 10, 5)
+    assert sweep.arm_of(variant) == "ei_w10_k5" and sweep.is_ei_arm("ei_k5")
+    assert not sweep.is_ei_arm("eik5") and sweep.parse_ei_arm("ei_w1e-05") == (1e-05, 1)
 
 
 @pytest.mark.parametrize(
@@ -59,6 +63,8 @@ def test_arms_and_their_configs(sweep):
         (["--f-last", "0"], "--f-last must be >= 1"),
         (["--ei-cost-weights", "-1"], "--ei-cost-weights must be distinct finite numbers >= 0"),
         (["--ei-cost-weights", "5", "5"], "--ei-cost-weights must be distinct"),
+        (["--ei-variants", "x3"], "--ei-variants: 'x3' is not w<W2>, k<K> or w<W2>_k<K>"),
+        (["--ei-variants", "k0"], "--ei-variants: 'k0' is not"),
     ],
 )
 def test_bad_input(sweep, args, message, capsys, tmp_path):

@@ -6,6 +6,8 @@ The team budget ``d = u - J_C`` is split into shares, one per agent, that sum to
   window, Expected Improvement / LogEI / qLogNEI), two agents or more.
 - :class:`UniformAllocator`: equal shares (the paper's UCA baseline).
 - :class:`FixedAllocator`: constant, user-given shares.
+- :class:`HeldAllocator`: wraps one of them, holding each proposal for ``period``
+  iterations and reporting their mean objective.
 
 All share the :class:`BudgetAllocator` API: ``propose()``, ``observe(shares, F)``,
 ``budgets(d)``, ``objective(J_R, J_C)``, ``diagnostics()``, ``state_dict()`` /
@@ -21,12 +23,14 @@ Examples:
 from torchrl_collab.allocation.acquisition import ACQUISITIONS, expected_improvement
 from torchrl_collab.allocation.base import BudgetAllocator, FixedAllocator, UniformAllocator
 from torchrl_collab.allocation.ei import EIAllocator
+from torchrl_collab.allocation.held import HeldAllocator
 
 __all__ = [
     "ACQUISITIONS",
     "BudgetAllocator",
     "EIAllocator",
     "FixedAllocator",
+    "HeldAllocator",
     "UniformAllocator",
     "expected_improvement",
 ]

@@ -18,6 +18,7 @@ from torchrl_collab.allocation import (
     BudgetAllocator,
     EIAllocator,
     FixedAllocator,
+    HeldAllocator,
     UniformAllocator,
 )
 from torchrl_collab.envs import make_env
@@ -249,7 +250,8 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
 
     The one place an allocator is built from a config: an :class:`EIAllocator`
     (``allocator_window``, ``min_share``, ``acquisition``, ``reward_weight``,
-    ``cost_weight``, ``seed``) for ``safe_happo`` and ``macpo``, a
+    ``cost_weight``, ``seed``; held for ``allocation_period`` iterations a proposal by a
+    :class:`HeldAllocator` when that is above 1) for ``safe_happo`` and ``macpo``, a
     :class:`UniformAllocator` for ``uca``; with ``fixed_shares`` a
     :class:`FixedAllocator` of those shares instead of the EI allocator (``min_share``
     bounds EI's search, not a fixed split).
@@ -257,6 +259,8 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
     Examples:
         >>> build_allocator(TrainConfig(fixed_shares=(0.3, 0.7)), 2).propose()
         tensor([0.3000, 0.7000])
+        >>> build_allocator(TrainConfig(allocation_period=5), 2)
+        HeldAllocator(EIAllocator(n_agents=2, window=10, min_share=0.1, acquisition='log_ei'), period=5)
         >>> build_allocator(TrainConfig(fixed_shares=(0.3, 0.7)), 3)
         Traceback (most recent call last):
         ...
@@ -278,7 +282,7 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         return UniformAllocator(
             n_agents, reward_weight=config.reward_weight, cost_weight=config.cost_weight
         )
-    return EIAllocator(
+    allocator = EIAllocator(
         n_agents,
         window=config.allocator_window,
         min_share=config.min_share,
@@ -287,6 +291,9 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         cost_weight=config.cost_weight,
         seed=config.seed,
     )
+    if config.allocation_period > 1:
+        allocator = HeldAllocator(allocator, config.allocation_period)
+    return allocator
 
 
 def saved_range_rays(update_state: dict, config: TrainConfig) -> int:

@@ -196,6 +196,13 @@ class TrainConfig:
         },
     )
     allocator_window: int = field(default=10, metadata={"help": "W: GP sliding window"})
+    allocation_period: int = field(
+        default=1,
+        metadata={
+            "help": "iterations each EI proposal is held for; EI observes the mean F over "
+            "them (HeldAllocator; 1: a new proposal every iteration, the paper's loop)"
+        },
+    )
     acquisition: str = field(default="log_ei", metadata={"help": f"one of {ACQUISITIONS}"})
     min_share: float = field(default=0.1, metadata={"help": "smallest budget share of an agent"})
     reward_weight: float = field(default=1.0, metadata={"help": "w1 of F = w1 J_R - w2 J_C"})
@@ -282,6 +289,7 @@ class TrainConfig:
             "rollout_steps",
             "eval_trials",
             "allocator_window",
+            "allocation_period",
             "epochs",
             "minibatches",
             "num_collectors",
