@@ -99,14 +99,15 @@ class HeldAllocator(BudgetAllocator):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        held_sum = float(state["held_sum"])
+        if not math.isfinite(held_sum):  # checked before anything is overwritten
+            raise ValueError(f"state_dict has a non-finite held_sum {held_sum}")
         super().load_state_dict(state)
         self.inner.load_state_dict(state["inner"])
         held = state["held"]
         self._held = None if held is None else torch.as_tensor(held, dtype=torch.float64).clone()
-        self._sum, self._count = float(state["held_sum"]), int(state["held_count"])
+        self._sum, self._count = held_sum, int(state["held_count"])
         self.inner_observations = [float(v) for v in state["inner_observations"]]
-        if not math.isfinite(self._sum):
-            raise ValueError(f"state_dict has a non-finite held_sum {self._sum}")
 
     def __repr__(self) -> str:
         return f"HeldAllocator({self.inner!r}, period={self.period})"
