@@ -184,7 +184,22 @@ STD_PARAMETRISATIONS = {
 }
 
 
-def build(method: str, env, tuned: dict, *, seed: int, hidden=(128, 128, 128), std: str = "harl"):
+#: The critics' value clip (normalised units): each update's default ("library": HAPPO's
+#: 0.2, MAPPO unclipped as TorchRL's ``MAPPOLoss``), or HARL's, which clips the value with
+#: the task's PPO ``clip_param`` (``use_clipped_value_loss``).
+VALUE_CLIPS = ("library", "harl")
+
+
+def build(
+    method: str,
+    env,
+    tuned: dict,
+    *,
+    seed: int,
+    hidden=(128, 128, 128),
+    std: str = "harl",
+    value_clip: str = "library",
+):
     """The policy and update of ``method`` with HARL's hyperparameters."""
     scale = STD_PARAMETRISATIONS[std]
     common = dict(
@@ -206,11 +221,13 @@ def build(method: str, env, tuned: dict, *, seed: int, hidden=(128, 128, 128), s
             lagrangian=False,
             critic_lr=5e-4,
             critic_epochs=tuned["epochs"],
+            clip_value=tuned["clip"] if value_clip == "harl" else 0.2,
             **common,
         )
         return policy, update
     actor, critic = make_mappo_modules(env, group="agents", num_cells=hidden, **scale)
-    return actor, MAPPOUpdate(actor, critic, group="agents", **common)
+    clip_value = tuned["clip"] if value_clip == "harl" else None
+    return actor, MAPPOUpdate(actor, critic, group="agents", clip_value=clip_value, **common)
 
 
 def evaluate(policy, task: str, *, episodes: int, steps: int, seed: int, backend: str) -> dict:
@@ -241,7 +258,9 @@ def train(task: str, method: str, args) -> dict:
         backend=args.backend,
         observation="state",
     )
-    policy, update = build(method, env, tuned, seed=args.seed, std=args.std)
+    policy, update = build(
+        method, env, tuned, seed=args.seed, std=args.std, value_clip=args.value_clip
+    )
     collector = Collector(
         env,
         policy,
@@ -286,6 +305,8 @@ def train(task: str, method: str, args) -> dict:
         "train_s": round(train_s, 1),
         "hyperparameters": tuned,
         "std": args.std,
+        "value_clip": args.value_clip,
+        "seed": args.seed,
         "curve": curve,
     }
 
@@ -332,6 +353,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         default="harl",
         choices=tuple(STD_PARAMETRISATIONS),
         help="the actors' std: HARL's bounded 0.5 sigmoid(p), or a free exp(p) from 0.5",
+    )
+    parser.add_argument(
+        "--value-clip",
+        default="library",
+        choices=VALUE_CLIPS,
+        help="the critics' value clip: each update's default (HAPPO 0.2, MAPPO none), or "
+        "HARL's (the task's PPO clip)",
     )
     parser.add_argument("--num-threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)

@@ -222,3 +222,19 @@ def test_benchmark_actors_use_harls_bounded_std(benchmark, method):
                 with torch.no_grad():
                     head.state_independent_scale.fill_(30.0)
                 assert 0.4999 < head(torch.zeros(1))[1].item() <= bound
+
+
+@needs_mamujoco
+def test_benchmark_value_clip_reaches_both_critics(benchmark):
+    env = make_mamujoco_env(
+        "Hopper", "3x1", num_envs=2, seed=0, backend="batched", observation="state"
+    )
+    tuned = benchmark.HARL_TUNED["Hopper:3x1"]  # HARL clips the value with clip_param 0.05
+
+    def radius(method, value_clip):
+        _, update = benchmark.build(method, env, tuned, seed=0, value_clip=value_clip)
+        clip = update.clip_value if method == "happo" else update.loss.clip_value
+        return None if clip is None else pytest.approx(float(clip))
+
+    assert radius("happo", "harl") == tuned["clip"] and radius("mappo", "harl") == tuned["clip"]
+    assert radius("happo", "library") == 0.2 and radius("mappo", "library") is None

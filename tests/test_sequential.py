@@ -291,6 +291,13 @@ def test_penalty_happo_and_mappo_share_the_call_signature_and_layout():
     ):
         assert key in d_happo.keys(True) and key in d_mappo.keys(True), key
         assert d_happo[key].shape == d_mappo[key].shape, key
+    # the value clip reaches TorchRL's loss (unclipped by default, as TorchRL's)
+    assert mappo.loss.clip_value is None
+    clipped = MAPPOUpdate(actor, critic, seed=0, clip_value=0.05)
+    assert float(clipped.loss.clip_value) == pytest.approx(0.05)
+    clipped(mbatch.clone())
+    with pytest.raises(ValueError, match="clip_value"):
+        MAPPOUpdate(actor, critic, clip_value=-0.1)
 
 
 def test_budget_horizon_episode_vs_discounted():

@@ -97,6 +97,9 @@ class MAPPOUpdate(nn.Module):
         0.99, 0.95, 10.0).
         value_norm (bool): a :class:`~torchrl.modules.PopArtValueNorm` in the
             loss (TorchRL's convention). Defaults to ``True``.
+        clip_value (float, optional): the value-clip radius, ``v_old + clamp(v - v_old,
+            -clip_value, clip_value)`` in the normaliser's units (TorchRL's ``clip_value``;
+            HARL clips with the PPO ``clip_epsilon``). Defaults to ``None``: unclipped.
         seed (int, optional): minibatch-shuffle seed.
 
     Reads ``("next", group, "reward")``, ``("next", "done" | "terminated")``,
@@ -120,6 +123,7 @@ class MAPPOUpdate(nn.Module):
         lmbda: float = 0.95,
         max_grad_norm: float | None = 10.0,
         value_norm: bool = True,
+        clip_value: float | None = None,
         seed: int | None = None,
     ):
         super().__init__()
@@ -131,6 +135,7 @@ class MAPPOUpdate(nn.Module):
         check_unit_interval("gamma", gamma, closed_right=False)
         check_unit_interval("lmbda", lmbda, closed_right=True)
         check_positive("max_grad_norm", max_grad_norm, allow_none=True)
+        check_positive("clip_value", clip_value, allow_none=True)
         g = unravel_key(group)
         gk = g if isinstance(g, tuple) else (g,)
         self.loss = MAPPOLoss(
@@ -139,6 +144,7 @@ class MAPPOUpdate(nn.Module):
             value_norm=PopArtValueNorm(shape=1) if value_norm else None,
             clip_epsilon=clip_epsilon,
             entropy_coeff=entropy_coeff,
+            clip_value=clip_value,
         )
         self.loss.set_keys(
             action=(*gk, "action"),
