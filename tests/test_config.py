@@ -110,6 +110,7 @@ NON_DEFAULT = dict(
     cost_penalty=2.0,
     clearance_margin=0.08,
     clearance_weight=2.0,
+    opposing_weight=0.0,
     actor_lr=1e-3,
     critic_lr=2e-3,
     epochs=2,
@@ -351,6 +352,12 @@ def _penalty(env):
     return [t.coeff for t in env.transform if isinstance(t, CostPenalty)]
 
 
+def _opposing(env):
+    from torchrl_collab.envs import OpposingCommandCost
+
+    return [t.weight for t in env.transform if isinstance(t, OpposingCommandCost)]
+
+
 def _clearance(env):
     from torchrl_collab.envs import ClearanceCost
 
@@ -436,6 +443,9 @@ CHECKS = {
         and "clearance" not in str(b("safe_happo").recorded["evaluate"]["env_kwargs"])
     ),
     "clearance_weight": lambda b, v: _clearance(b("mappo").env)[0][1] == v,
+    "opposing_weight": lambda b, v: (
+        _opposing(b("safe_happo").env) == _opposing(b("happo").env) == [v]
+    ),
     "actor_lr": lambda b, v: (
         all(_lr(o) == v for o in b("safe_happo").update.actor_optimizers)
         and _lr(b("mappo").update.optimizer) == v

@@ -12,6 +12,7 @@ from torchrl_collab.envs import (
     ROBOT_FEATURES,
     SLOW_ROBOT,
     TEAMS,
+    WEAK_FOLLOWER,
     Region,
     RobotSpec,
     TeamSpec,
@@ -47,6 +48,64 @@ def test_hetero_team_specs_check_and_observations_keep_their_shape():
     assert hetero.observation_spec == same.observation_spec
     high = hetero.action_spec["agents", "action"].space.high[0]
     assert torch.allclose(high, torch.tensor([[1.0, 0.5, 1.5], [0.6, 0.3, 0.9]]))
+
+
+def team_speed_when_one_pulls(team: str, puller: int, steps: int = 20) -> torch.Tensor:
+    """Robot ``puller`` commands full speed ahead, the other robot a standstill; the team's
+    speed (the norm of the robots' mean velocity) after ``steps`` steps, ``[num_envs]``."""
+    env = TransportEnv(OPEN, num_envs=3, seed=0, team=team, num_threads=1)
+    td = env.reset()
+    action = torch.zeros(env.num_envs, 2, 3)
+    action[:, puller, 0] = 10.0
+    for _ in range(steps):
+        td["agents", "action"] = action
+        td = env.step(td)["next"]
+    return td["agents", "velocity"].mean(-2).norm(dim=-1)
+
+
+def test_the_follower_team_goes_where_its_leader_goes():
+    # the weak follower (22.5 N) cannot hold the leader (150 N) back, nor pull it along
+    assert TEAMS["follower"].robot_specs == (RobotSpec(), WEAK_FOLLOWER)
+    leader = team_speed_when_one_pulls("follower", 0)
+    follower = team_speed_when_one_pulls("follower", 1)
+    assert (leader > 0.65).all() and (follower < 0.2).all(), (leader, follower)
+    # two equal robots: either one pulls the team at half its speed (0.5 m/s)
+    equal = torch.stack([team_speed_when_one_pulls("default", i) for i in (0, 1)])
+    assert torch.allclose(equal, torch.tensor(0.5), atol=0.02), equal
+
+
+def payload_path(cart_action: torch.Tensor, steps: int = 12) -> torch.Tensor:
+    """The cart team's payload (x, y) over ``steps`` steps from the same reset: robot 0
+    drives forward and turns, the cart commands ``cart_action`` ``[3]``; ``[steps, 3, 2]``."""
+    env = TransportEnv(OPEN, num_envs=3, seed=0, team="cart", num_threads=1)
+    td = env.reset()
+    action = torch.zeros(env.num_envs, 2, 3)
+    action[:, 0] = torch.tensor([1.0, 0.2, 0.5])
+    action[:, 1] = cart_action
+    path = []
+    for _ in range(steps):
+        td["agents", "action"] = action
+        td = env.step(td)["next"]
+        path.append(td["payload", "position"].clone())
+        # the cart's heading is the rod's: a fixed platform
+        torch.testing.assert_close(
+            td["agents", "yaw"][:, 1], td["payload", "yaw"], atol=2e-3, rtol=0
+        )
+    return torch.stack(path)
+
+
+def test_the_cart_is_towed_whatever_it_commands():
+    quiet = payload_path(torch.zeros(3))
+    loud = payload_path(torch.tensor([-1.0, 1.0, -1.0]) * 10)  # clipped to its bounds
+    travel = (quiet[-1] - quiet[0]).norm(dim=-1)
+    # its 1.5 N against the tow: a few cm over the metre or more the leader pulls it
+    deviation = (loud - quiet).norm(dim=-1).amax(0)
+    assert (travel > 1.0).all() and (deviation < 0.1 * travel).all(), (travel, deviation)
+    # a robot on a rotating platform keeps its own heading instead
+    td = TransportEnv(OPEN, num_envs=3, seed=0, team="follower", num_threads=1).reset()
+    assert (td["agents", "yaw"][:, 1] - td["payload", "yaw"]).abs().max() > 0.1
+    with pytest.raises(ValueError, match=r"platform must be one of \['rotating', 'fixed'\]"):
+        RobotSpec(platform="welded")
 
 
 def test_per_robot_bounds_and_force_limits_reach_the_actuators():
@@ -108,7 +167,9 @@ def test_bad_team_input(kwargs, match):
 def test_bad_robot_and_team_names():
     with pytest.raises(ValueError, match="max_force must be None or > 0"):
         RobotSpec(max_force=0.0)
-    with pytest.raises(ValueError, match=r"team must be one of \['default', 'hetero'\]"):
+    with pytest.raises(
+        ValueError, match=r"team must be one of \['default', 'hetero', 'follower', 'cart'\]"
+    ):
         TransportEnv("gate", num_envs=1, team="trio")
     with pytest.raises(ValueError, match="--team must be one of"):
         TrainConfig(team="trio")
@@ -123,7 +184,9 @@ def test_team_flag_builds_the_team(capsys):
     assert build_env(config, num_envs=1).base_env.team == TEAMS["hetero"]
     with pytest.raises(SystemExit):
         parse_config(["--team", "trio"], description="t", defaults=TrainConfig())
-    assert "--team must be one of ['default', 'hetero']" in capsys.readouterr().err
+    assert (
+        "--team must be one of ['default', 'hetero', 'follower', 'cart']" in capsys.readouterr().err
+    )
 
 
 @pytest.mark.slow

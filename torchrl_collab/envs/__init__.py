@@ -23,8 +23,10 @@ from torchrl_collab.envs.scenes import (
     make_scene,
 )
 from torchrl_collab.envs.team import (
+    CART,
     SLOW_ROBOT,
     TEAMS,
+    WEAK_FOLLOWER,
     PlanarTeamModel,
     RobotSpec,
     TeamSpec,
@@ -71,7 +73,9 @@ __all__ = [
     "RobotSpec",
     "SCENES",
     "SCENE_FAMILIES",
+    "CART",
     "SLOW_ROBOT",
+    "WEAK_FOLLOWER",
     "SceneLayout",
     "TEAMS",
     "TeamSpec",

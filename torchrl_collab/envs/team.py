@@ -38,6 +38,10 @@ OBSTACLE_HEIGHT = 0.6
 RANGE_HEIGHT = 0.3
 
 
+#: How a robot carries the payload (:attr:`RobotSpec.platform`).
+PLATFORMS = ("rotating", "fixed")
+
+
 @dataclass(frozen=True)
 class RobotSpec:
     """Footprint, mass and limits of one robot base (defaults: a Unitree Go2 body).
@@ -53,6 +57,9 @@ class RobotSpec:
             (``None``: the controller's, 150 N); with the base's mass it bounds the
             robot's acceleration, ``a <= max_force / mass`` (its agility).
         max_torque: torque limit of its yaw actuator, N m (``None``: the controller's, 30).
+        platform: ``"rotating"`` (the paper's: the robot turns freely under the payload,
+            an ``equality/connect``) or ``"fixed"`` (the payload is bolted to the robot, an
+            ``equality/weld``: the robot's heading is the payload's, in line with the rod).
     """
 
     length: float = 0.70
@@ -63,8 +70,13 @@ class RobotSpec:
     max_yaw_rate: float = 1.5
     max_force: float | None = None
     max_torque: float | None = None
+    platform: str = "rotating"
 
     def __post_init__(self):
+        if self.platform not in PLATFORMS:
+            raise ValueError(
+                f"RobotSpec.platform must be one of {list(PLATFORMS)}, got {self.platform!r}"
+            )
         for name in ("length", "width", "mass", "max_speed", "max_lateral_speed", "max_yaw_rate"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RobotSpec.{name} must be > 0, got {getattr(self, name)}")
@@ -195,11 +207,35 @@ class TeamSpec:
 SLOW_ROBOT = RobotSpec(
     max_speed=0.6, max_lateral_speed=0.3, max_yaw_rate=0.9, max_force=60.0, max_torque=12.0
 )
+#: The second robot of the ``"follower"`` team: half the default command bounds (0.5 m/s,
+#: 0.25 m/s, 0.75 rad/s) and 15 % of its force and torque limits (22.5 N, 4.5 N m: at most
+#: 1.5 m/s^2 on its own), so the first robot drags the team and sets its path, while the
+#: follower still turns its own body under the rod; same footprint and mass.
+WEAK_FOLLOWER = RobotSpec(
+    max_speed=0.5, max_lateral_speed=0.25, max_yaw_rate=0.75, max_force=22.5, max_torque=4.5
+)
+#: The second "robot" of the ``"cart"`` team: a cart bolted to the rod (a fixed platform, so
+#: its heading is the rod's) whose drive is all but off (1.5 N, 0.3 N m), so whatever it
+#: commands, the first robot tows it: the limit of a team in which one robot's actions
+#: cannot change the cost. Its commands still enter the opposing-command cost ``c_m``;
+#: ``--opposing-weight 0`` drops that term.
+CART = RobotSpec(
+    max_speed=0.5,
+    max_lateral_speed=0.25,
+    max_yaw_rate=0.75,
+    max_force=1.5,
+    max_torque=0.3,
+    platform="fixed",
+)
 #: Named teams (the recipes' ``--team``): ``"default"``, the paper's two identical robots;
-#: ``"hetero"``, a default first robot and :data:`SLOW_ROBOT` second.
+#: ``"hetero"``, a default first robot and :data:`SLOW_ROBOT` second; ``"follower"``, a
+#: default leader and :data:`WEAK_FOLLOWER`, a team whose robots play different roles;
+#: ``"cart"``, a default robot towing :data:`CART`.
 TEAMS = {
     "default": TeamSpec(),
     "hetero": TeamSpec(robots=(RobotSpec(), SLOW_ROBOT)),
+    "follower": TeamSpec(robots=(RobotSpec(), WEAK_FOLLOWER)),
+    "cart": TeamSpec(robots=(RobotSpec(), CART)),
 }
 
 
@@ -209,10 +245,12 @@ def make_team(team: str | TeamSpec) -> TeamSpec:
     Examples:
         >>> make_team("hetero").robot_specs[1].max_speed
         0.6
+        >>> [r.platform for r in make_team("cart").robot_specs]
+        ['rotating', 'fixed']
         >>> make_team("trio")
         Traceback (most recent call last):
         ...
-        ValueError: team must be one of ['default', 'hetero'] or a TeamSpec, got 'trio'
+        ValueError: team must be one of ['default', 'hetero', 'follower', 'cart'] or a TeamSpec, got 'trio'
     """
     if isinstance(team, TeamSpec):
         return team
@@ -256,10 +294,12 @@ def add_team(root: mjcf.RootElement, team: TeamSpec, controller) -> None:
         payload.add("joint", name=f"payload_{joint}", type=kind, axis=direction)
     anchors = team.anchors()
     add_payload_geometry(payload, team)
-    for i, anchor in enumerate(anchors):
+    for i, (anchor, robot) in enumerate(zip(anchors, team.robot_specs, strict=True)):
         payload.add("site", name=f"payload_anchor{i}", pos=[anchor[0], anchor[1], 0], size=[0.02])
+        # a connect leaves the robot's yaw free (a rotating platform); a weld also aligns the
+        # two sites' frames, so the robot's heading is the payload's
         root.equality.add(
-            "connect",
+            "connect" if robot.platform == "rotating" else "weld",
             name=f"platform{i}",
             site1=f"payload_anchor{i}",
             site2=f"robot{i}_centre",
@@ -443,6 +483,8 @@ class PlanarTeamModel:
         ).reshape(-1)
         self.yaw_v = torch.tensor([vadr(f"robot{i}_yaw") for i in range(n)])
         self.payload_q = torch.tensor([qadr("payload_x"), qadr("payload_y"), qadr("payload_yaw")])
+        #: [n]: robots on a fixed platform, whose heading :meth:`place` sets to the payload's
+        self.fixed = torch.tensor([r.platform == "fixed" for r in self.team.robot_specs])
 
     # index_select, not qpos[:, index]: the same columns, at a fraction of the cost on small rows
     def pose(self, qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -475,8 +517,11 @@ class PlanarTeamModel:
         centre: torch.Tensor,
         heading: torch.Tensor,
     ) -> None:
-        """Write the robots' and the payload's poses into rows ``rows`` of ``qpos``."""
+        """Write the robots' and the payload's poses into rows ``rows`` of ``qpos``; a robot
+        on a fixed platform takes the payload's ``heading`` instead of its ``robot_yaw``."""
         k = robots.shape[0]
+        if self.fixed.any():
+            robot_yaw = torch.where(self.fixed, heading[:, None].to(robot_yaw), robot_yaw)
         qpos[rows, self.xy_q] = robots.reshape(k, -1)
         qpos[rows, self.yaw_q] = robot_yaw
         qpos[rows, self.payload_q] = torch.cat([centre, heading[:, None]], -1)

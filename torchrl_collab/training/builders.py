@@ -90,6 +90,7 @@ def build_env(
         num_envs=num_envs or config.num_envs,
         seed=config.seed if seed is None else seed,
         cost_penalty=penalty,
+        weights={"opposing_command": config.opposing_weight},
         clearance_margin=config.clearance_margin or None,
         clearance_weight=config.clearance_weight,
         num_threads=config.num_threads or None,

@@ -82,7 +82,9 @@ class TrainConfig:
         metadata={
             "help": f"one of {TEAM_NAMES}: the paper's two identical robots, or 'hetero' (the "
             "second robot slower, 60 %% of the speed bounds, and less agile, 40 %% of the "
-            "force and torque limits: torchrl_collab.envs.TEAMS)"
+            "force and torque limits), or 'follower' (a weak second robot, half the speed "
+            "bounds and 15 %% of the force limits, that the first drags: "
+            "torchrl_collab.envs.TEAMS)"
         },
     )
     tracking: str = field(
@@ -187,6 +189,13 @@ class TrainConfig:
 
     # the constraint and its allocation
     cost_limit: float = field(default=0.5, metadata={"help": "u: limit of the episode cost J_C"})
+    opposing_weight: float = field(
+        default=1.0,
+        metadata={
+            "help": "w_m of the opposing-command cost c_m (the paper's 1; 0 drops the term, "
+            "e.g. for a team whose second robot cannot push: --team cart)"
+        },
+    )
     fixed_shares: tuple[float, ...] = field(
         default=(),
         metadata={
@@ -312,6 +321,7 @@ class TrainConfig:
             "num_threads",
             "clearance_margin",
             "clearance_weight",
+            "opposing_weight",
         )
         for name in non_negative:
             if not getattr(self, name) >= 0:
