@@ -23,6 +23,7 @@ import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchrl_collab.envs.scenes import Obstacle, ObstacleGeometry, TransportScene, make_scene
@@ -357,9 +358,41 @@ def plot_allocation(history: Mapping[str, Sequence], path: str | Path, *, title:
     return _save(fig, path)
 
 
+#: iterations the split sweep's top panel averages each seed's EI share over
+SHARE_WINDOW = 10
+
+
+def share_band(history: Sequence[Mapping], *, window: int):
+    """Each seed's share smoothed by a trailing mean over ``window`` iterations, then the
+    mean and range over seeds at each iteration: ``(frames, mean, low, high)`` (arrays over
+    the iterations every seed has), or ``None`` without any.
+
+    ``smoothed_t = mean(share_{t-w+1..t})`` (fewer at the start), ``w = window``.
+
+    Examples:
+        >>> runs = [{"seed": 0, "frames": [1, 2, 3], "share": [0.2, 0.4, 0.6]},
+        ...         {"seed": 1, "frames": [1, 2, 3, 4], "share": [0.6, 0.6, 0.6, 0.6]}]
+        >>> frames, mean, low, high = share_band(runs, window=2)
+        >>> frames.tolist(), mean.round(2).tolist(), low.round(2).tolist(), high.round(2).tolist()
+        ([1, 2, 3], [0.4, 0.45, 0.55], [0.2, 0.3, 0.5], [0.6, 0.6, 0.6])
+    """
+    runs = [r for r in history if len(r.get("share", ()))]
+    if not runs:
+        return None
+    length = min(len(r["share"]) for r in runs)
+    shares = np.array([np.asarray(r["share"][:length], dtype=float) for r in runs])
+    cumulative = np.cumsum(np.pad(shares, ((0, 0), (1, 0))), axis=1)
+    steps = np.arange(1, length + 1)
+    start = np.maximum(steps - window, 0)
+    smoothed = (cumulative[:, steps] - cumulative[:, start]) / (steps - start)
+    frames = np.asarray(runs[0]["frames"][:length])
+    return frames, smoothed.mean(0), smoothed.min(0), smoothed.max(0)
+
+
 def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Path:
     """The split sweep (``benchmarks/split_sweep.py``): against the share of agent 0,
-    the EI allocator's shares over training (top: one line per seed and EI arm, frames
+    the EI allocator's shares over training (top: per EI arm the mean over seeds of each
+    seed's :data:`SHARE_WINDOW`-iteration running mean, with the seeds' range shaded; frames
     upwards), then ``F``, collision % and arrival % of each fixed split with its interval
     (UCA, the share 0.5, marked), and each EI arm at its final share (horizontal bar: that
     share's interval over seeds).
@@ -392,15 +425,26 @@ def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Pa
         ((a, v) for a, v in arms.items() if v.get("share") is not None), key=lambda x: x[1]["share"]
     )
     ei_arms = sweep.get("ei_arms") or ({"ei": sweep["ei"]} if sweep.get("ei") else {})
-    top = axes[0]
-    for arm, ei in ei_arms.items():
-        for run in ei.get("share_history", []):
-            top.plot(
-                run["share"], run["frames"], lw=0.8, alpha=0.7, label=f"{arm}, seed {run['seed']}"
-            )
-    top.set(ylabel="frames", title="EI allocator: share of agent 0 over training")
-    if any(ei.get("share_history") for ei in ei_arms.values()):
-        top.legend(fontsize=6, ncol=2)
+    colours = ("tab:red", "tab:purple", "tab:brown", "tab:pink")
+    top, drawn = axes[0], False
+    for k, (arm, ei) in enumerate(ei_arms.items()):
+        band = share_band(ei.get("share_history", []), window=SHARE_WINDOW)
+        if band is None:
+            continue
+        drawn = True
+        frames, mean, low, high = band
+        colour = colours[k % len(colours)]
+        top.fill_betweenx(frames, low, high, color=colour, alpha=0.15, lw=0)
+        top.plot(
+            mean, frames, color=colour, lw=1.2, label=f"{arm} ({len(ei['share_history'])} seeds)"
+        )
+    top.axvline(0.5, color="tab:green", lw=0.8, ls="--")
+    top.set(
+        ylabel="frames",
+        title=f"EI's share of agent 0 ({SHARE_WINDOW}-iteration mean, range over seeds)",
+    )
+    if drawn:
+        top.legend(fontsize=7)
 
     def interval(entry):
         e = entry.get("estimate")
@@ -410,7 +454,6 @@ def plot_split_sweep(sweep: Mapping, path: str | Path, *, title: str = "") -> Pa
 
     panels = (("F", "F = w1 J_R - w2 J_C (end of training)"), ("collision_rate", "collision %"))
     panels += (("arrival_rate", "arrival %"),)
-    colours = ("tab:red", "tab:purple", "tab:brown", "tab:pink")
     for ax, (key, label) in zip(axes[1:], panels, strict=True):
         xs, ys, lows, highs = [], [], [], []
         for _, entry in fixed:
