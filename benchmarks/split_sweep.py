@@ -93,33 +93,40 @@ def arm_name(share: float) -> str:
 DEFAULT_COST_WEIGHT = TrainConfig().cost_weight
 
 
-_EI_ARM = re.compile(r"ei(?:_w(?P<w>[0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?))?(?:_k(?P<k>[0-9]+))?")
+_EI_ARM = re.compile(
+    r"ei(?:_w(?P<w>[0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?))?(?:_k(?P<k>[0-9]+))?(?P<dt>_dt)?"
+)
 
 
-def ei_arm_name(cost_weight: float, period: int = 1) -> str:
-    """The EI arm whose objective weighs the cost by ``cost_weight`` and that holds each
-    proposal for ``period`` iterations (the defaults leave their part of the name out).
+def ei_arm_name(cost_weight: float, period: int = 1, detrend: bool = False) -> str:
+    """The EI arm whose objective weighs the cost by ``cost_weight``, that holds each
+    proposal for ``period`` iterations and (``detrend``, suffix ``_dt``) models F net of
+    its drift (``--allocator-detrend``); the defaults leave their part of the name out.
 
     Examples:
         >>> ei_arm_name(1.0), ei_arm_name(10.0), ei_arm_name(2.5, 10), ei_arm_name(1.0, 5)
         ('ei', 'ei_w10', 'ei_w2.5_k10', 'ei_k5')
+        >>> ei_arm_name(10.0, 10, detrend=True)
+        'ei_w10_k10_dt'
     """
     name = "ei" if cost_weight == DEFAULT_COST_WEIGHT else f"ei_w{cost_weight:g}"
-    return name if period == 1 else f"{name}_k{period}"
+    name = name if period == 1 else f"{name}_k{period}"
+    return f"{name}_dt" if detrend else name
 
 
-def parse_ei_arm(arm: str) -> tuple[float, int] | None:
-    """``(cost_weight, period)`` of an EI arm's name, ``None`` for any other name.
+def parse_ei_arm(arm: str) -> tuple[float, int, bool] | None:
+    """``(cost_weight, period, detrend)`` of an EI arm's name, ``None`` for any other name.
 
     Examples:
-        >>> parse_ei_arm("ei_w10_k10"), parse_ei_arm("ei"), parse_ei_arm("uca")
-        ((10.0, 10), (1.0, 1), None)
+        >>> parse_ei_arm("ei_w10_k10"), parse_ei_arm("ei_dt"), parse_ei_arm("uca")
+        ((10.0, 10, False), (1.0, 1, True), None)
     """
     match = _EI_ARM.fullmatch(arm)
     if match is None:
         return None
     w, k = match["w"], match["k"]
-    return (DEFAULT_COST_WEIGHT if w is None else float(w), 1 if k is None else int(k))
+    weight = DEFAULT_COST_WEIGHT if w is None else float(w)
+    return weight, 1 if k is None else int(k), match["dt"] is not None
 
 
 def is_ei_arm(arm: str) -> bool:
@@ -131,13 +138,14 @@ def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
     if arm == "uca":
         return dataclasses.replace(base, method="uca", fixed_shares=())
     if is_ei_arm(arm):
-        weight, period = parse_ei_arm(arm)
+        weight, period, detrend = parse_ei_arm(arm)
         return dataclasses.replace(
             base,
             method="safe_happo",
             fixed_shares=(),
             cost_weight=weight,
             allocation_period=period,
+            allocator_detrend=detrend,
         )
     return dataclasses.replace(
         base, method="safe_happo", fixed_shares=(share, round(1.0 - share, 12))
@@ -167,7 +175,7 @@ def arm_of(config: TrainConfig) -> str:
         return config.method
     share = arm_share(config)
     if share is None:
-        return ei_arm_name(config.cost_weight, config.allocation_period)
+        return ei_arm_name(config.cost_weight, config.allocation_period, config.allocator_detrend)
     return arm_name(share)
 
 
@@ -207,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=(),
         metavar="SUFFIX",
         help="also train these EI arms, named by suffix: w<W2> (cost weight), k<K> (each "
-        "proposal held for K iterations), or both, e.g. w10_k10 (arm ei_w10_k10)",
+        "proposal held for K iterations), or both, e.g. w10_k10 (arm ei_w10_k10); a final _dt "
+        "(or dt alone) detrends F (--allocator-detrend), e.g. w10_k10_dt",
     )
     parser.add_argument("--out-dir", default="runs/split_sweep")
     parser.add_argument(
@@ -248,7 +257,8 @@ def check_args(parser: argparse.ArgumentParser, ours, rest: list[str]) -> None:
         parsed = parse_ei_arm(f"ei_{suffix}")
         if parsed is None or parsed[1] < 1 or not np.isfinite(parsed[0]):
             parser.error(
-                f"--ei-variants: {suffix!r} is not w<W2>, k<K> or w<W2>_k<K> (e.g. w10_k10)"
+                f"--ei-variants: {suffix!r} is not w<W2>, k<K>, w<W2>_k<K>, each optionally "
+                "followed by _dt, or dt (e.g. w10_k10, w10_k10_dt)"
             )
     for name in ("f_last", "bootstrap_reps"):
         if getattr(ours, name) < 1:
@@ -272,9 +282,9 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
     arms.setdefault("uca", 0.5)
     main = requested if requested is not None else TrainConfig()
     if ours.ei:
-        arms[ei_arm_name(main.cost_weight, main.allocation_period)] = None
+        arms[ei_arm_name(main.cost_weight, main.allocation_period, main.allocator_detrend)] = None
     for weight in ours.ei_cost_weights:
-        arms[ei_arm_name(weight, main.allocation_period)] = None
+        arms[ei_arm_name(weight, main.allocation_period, main.allocator_detrend)] = None
     for suffix in ours.ei_variants:
         arms[ei_arm_name(*parse_ei_arm(f"ei_{suffix}"))] = None
     if ours.table_only:
@@ -306,7 +316,13 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
     results = collect_runs(
         configs,
         train=not ours.table_only,
-        arm_fields=("method", "fixed_shares", "cost_weight", "allocation_period"),
+        arm_fields=(
+            "method",
+            "fixed_shares",
+            "cost_weight",
+            "allocation_period",
+            "allocator_detrend",
+        ),
     )
     first = {arm: configs[(arm, s)] for arm, s in reversed(list(configs))}
     return results, {arm: arm_share(c) for arm, c in first.items()}, first

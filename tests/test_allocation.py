@@ -185,6 +185,43 @@ def test_sliding_window_follows_a_moving_optimum():
     assert near >= 14, near  # uniform search: 20% of 36
 
 
+def drifting_window(alloc: EIAllocator) -> None:
+    """Ten observations whose share of agent 0 falls from 0.9 to 0.1 while F rises by 10 a
+    round (the policies learning), on top of a share effect that favours high shares."""
+    for j, share in enumerate((0.9, 0.7, 0.8, 0.5, 0.6, 0.3, 0.4, 0.2, 0.3, 0.1)):
+        alloc.observe(torch.tensor([share, 1 - share]), 10.0 * j + 5.0 * share)
+
+
+def posterior_mean(alloc: EIAllocator, share: float) -> float:
+    with torch.no_grad():
+        return float(alloc.model.posterior(torch.tensor([[share]], dtype=torch.float64)).mean)
+
+
+def test_detrend_keeps_the_drift_of_f_from_being_credited_to_the_shares():
+    plain, detrended = (EIAllocator(2, window=10, seed=0, detrend=d) for d in (False, True))
+    for alloc in (plain, detrended):
+        drifting_window(alloc)
+        alloc.propose()
+        assert alloc.last_reason == "gp"
+    # the plain GP sees F fall with the share (the drift); net of it, F rises with it
+    assert posterior_mean(plain, 0.8) < posterior_mean(plain, 0.2)
+    assert posterior_mean(detrended, 0.8) > posterior_mean(detrended, 0.2)
+    assert float(detrended.propose()[0]) > 0.5
+    # the observation times travel with the state; a state without them (older
+    # checkpoints) reads the window as the last observations in order
+    state = detrended.state_dict()
+    assert state["window_times"].tolist() == list(range(1, 11)) and state["detrend"]
+    resumed = EIAllocator(2, window=10, seed=0, detrend=True)
+    resumed.load_state_dict({k: v for k, v in state.items() if k != "window_times"})
+    assert resumed.state_dict()["window_times"].tolist() == list(range(1, 11))
+    with pytest.raises(ValueError, match="detrend=True"):
+        EIAllocator(2, window=10).load_state_dict(state)
+    with pytest.raises(ValueError, match="detrend needs window >= 3"):
+        EIAllocator(2, window=2, detrend=True)
+    with pytest.raises(ValueError, match="detrend must be True or False"):
+        EIAllocator(2, detrend=1)
+
+
 # ------------------------------------------------------------- determinism / state
 def test_seeded_runs_are_identical_and_seeds_differ():
     def trace(seed, n, acquisition):

@@ -98,6 +98,7 @@ NON_DEFAULT = dict(
     cost_limit=2.5,
     allocator_window=4,
     allocation_period=3,
+    allocator_detrend=True,
     acquisition="ei",
     min_share=0.2,
     reward_weight=0.7,
@@ -406,6 +407,9 @@ CHECKS = {
     )(*b("uca").budgets_of_one_iteration()),
     # the EI allocator, inside the HeldAllocator that allocation_period=3 wraps it in
     "allocator_window": lambda b, v: b("safe_happo").allocator.inner.window == v,
+    "allocator_detrend": lambda b, v: (
+        b("safe_happo").allocator.inner.detrend == v and b("macpo").allocator.inner.detrend == v
+    ),
     "allocation_period": lambda b, v: (
         b("safe_happo").allocator.period == v and b("macpo").allocator.period == v
     ),

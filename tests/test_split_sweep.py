@@ -50,7 +50,10 @@ def test_arms_and_their_configs(sweep):
     variant = sweep.arm_config(base, "ei_w10_k5", None)
     assert (variant.method, variant.cost_weight, variant.allocation_period) == ("safe_happo", 10, 5)
     assert sweep.arm_of(variant) == "ei_w10_k5" and sweep.is_ei_arm("ei_k5")
-    assert not sweep.is_ei_arm("eik5") and sweep.parse_ei_arm("ei_w1e-05") == (1e-05, 1)
+    assert not sweep.is_ei_arm("eik5") and sweep.parse_ei_arm("ei_w1e-05") == (1e-05, 1, False)
+    detrended = sweep.arm_config(base, "ei_w10_k10_dt", None)
+    assert detrended.allocator_detrend and detrended.allocation_period == 10
+    assert sweep.arm_of(detrended) == "ei_w10_k10_dt" and not sweep.is_ei_arm("ei_dt_k10")
 
 
 @pytest.mark.parametrize(
@@ -63,7 +66,7 @@ def test_arms_and_their_configs(sweep):
         (["--f-last", "0"], "--f-last must be >= 1"),
         (["--ei-cost-weights", "-1"], "--ei-cost-weights must be distinct finite numbers >= 0"),
         (["--ei-cost-weights", "5", "5"], "--ei-cost-weights must be distinct"),
-        (["--ei-variants", "x3"], "--ei-variants: 'x3' is not w<W2>, k<K> or w<W2>_k<K>"),
+        (["--ei-variants", "x3"], "--ei-variants: 'x3' is not w<W2>, k<K>, w<W2>_k<K>"),
         (["--ei-variants", "k0"], "--ei-variants: 'k0' is not"),
     ],
 )

@@ -114,6 +114,12 @@ class EIAllocator(BudgetAllocator):
         jitter: standard deviation of the perturbation of fallback proposals, as a
             fraction of the free share ``1 - n_agents * min_share``.
         duplicate_tol: shares closer than this (max-norm) count as the same point.
+        detrend: model the objective net of its drift over training: with ``t_j`` the
+            index of observation ``j`` (1, 2, ...), fit ``F_j ~ a + b t_j`` by least
+            squares over the window and give the GP the residuals ``F_j - (a + b t_j)``
+            (EI's incumbent is the best residual). As the policies learn, ``F`` rises or
+            falls whatever the shares; without it the GP credits that drift to the shares
+            tried while it happened. Needs ``window >= 3``.
 
     Examples:
         >>> alloc = EIAllocator(2, window=10, min_share=0.1, seed=0)
@@ -161,6 +167,7 @@ class EIAllocator(BudgetAllocator):
         warm_start: bool = True,
         jitter: float = 0.05,
         duplicate_tol: float = 1e-4,
+        detrend: bool = False,
     ) -> None:
         super().__init__(
             n_agents, min_share=min_share, reward_weight=reward_weight, cost_weight=cost_weight
@@ -176,6 +183,11 @@ class EIAllocator(BudgetAllocator):
         self.warm_start = bool(warm_start)
         self.jitter = _check_nonneg(jitter, "jitter")
         self.duplicate_tol = _check_nonneg(duplicate_tol, "duplicate_tol")
+        if not isinstance(detrend, bool):
+            raise ValueError(f"detrend must be True or False, got {detrend!r}")
+        if detrend and self.window < 3:
+            raise ValueError(f"detrend needs window >= 3 (a line through 2 points), got {window}")
+        self.detrend = detrend
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
             raise ValueError(f"seed must be an integer or None, got {seed!r}")
         self._generator = torch.Generator()
@@ -191,7 +203,8 @@ class EIAllocator(BudgetAllocator):
         self._bounds = torch.tensor(
             [[low] * self._input_dim, [high] * self._input_dim], dtype=torch.float64
         )
-        self._window: deque[tuple[torch.Tensor, float]] = deque(maxlen=self.window)
+        # (shares, F, t): t the observation's index, for detrend
+        self._window: deque[tuple[torch.Tensor, float, int]] = deque(maxlen=self.window)
         self._warm_state: dict[str, torch.Tensor] | None = None
         # last successful fit (kept through fallback rounds) / last round (reset each round)
         self._gp_info = {f"gp_lengthscale_{i}": _NAN for i in range(self._input_dim)} | {
@@ -209,7 +222,7 @@ class EIAllocator(BudgetAllocator):
 
     # ------------------------------------------------------------------ hooks
     def _record(self, shares: torch.Tensor, objective: float) -> None:
-        self._window.append((shares, objective))
+        self._window.append((shares, objective, self._observations))
 
     def _propose(self) -> torch.Tensor:
         self._round_info = self._empty_round_info()
@@ -232,11 +245,14 @@ class EIAllocator(BudgetAllocator):
     # --------------------------------------------------------------- proposal
     def _propose_from_window(self, round_seed: int) -> torch.Tensor:
         if self._window:
-            self._round_info["best_objective"] = max(f for _, f in self._window)
+            self._round_info["best_objective"] = max(f for _, f, _ in self._window)
         if len(self._window) < self.n_initial:
             return self._fallback("too_few_observations", explore=True)
-        x = torch.stack([s for s, _ in self._window])
-        y = torch.tensor([f for _, f in self._window], dtype=torch.float64)
+        x = torch.stack([s for s, _, _ in self._window])
+        y = torch.tensor([f for _, f, _ in self._window], dtype=torch.float64)
+        if self.detrend:
+            t = torch.tensor([t for _, _, t in self._window], dtype=torch.float64)
+            y = detrended(y, t)
         distinct_x = distinct_rows(x, tol=self.duplicate_tol)
         if distinct_x.shape[0] < x.shape[0]:
             self._counters["duplicate_points"] += 1
@@ -423,7 +439,7 @@ class EIAllocator(BudgetAllocator):
     def state_dict(self) -> dict[str, Any]:
         state = super().state_dict()
         if self._window:
-            shares = torch.stack([s for s, _ in self._window])
+            shares = torch.stack([s for s, _, _ in self._window])
         else:
             shares = torch.empty(0, self.n_agents, dtype=torch.float64)
         warm = self._warm_state
@@ -431,22 +447,34 @@ class EIAllocator(BudgetAllocator):
             {
                 "window_shares": shares,
                 "window_objectives": torch.tensor(
-                    [f for _, f in self._window], dtype=torch.float64
+                    [f for _, f, _ in self._window], dtype=torch.float64
                 ),
+                "window_times": torch.tensor([t for _, _, t in self._window], dtype=torch.long),
                 "generator_state": self._generator.get_state(),
                 "warm_state": None if warm is None else {k: v.clone() for k, v in warm.items()},
                 "gp_info": dict(self._gp_info),
                 "round_info": dict(self._round_info),
                 "last_reason": self.last_reason,
+                "detrend": self.detrend,
             }
         )
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("detrend", False) != self.detrend:  # absent before detrend: False
+            raise ValueError(
+                f"state_dict was saved with detrend={state.get('detrend', False)!r}, "
+                f"this allocator has detrend={self.detrend!r}"
+            )
         super().load_state_dict(state)
         shares = state["window_shares"].to(torch.float64).unbind(0)
         objectives = state["window_objectives"].tolist()
-        self._window = deque(zip(shares, objectives, strict=True), maxlen=self.window)
+        times = state.get("window_times")  # absent from checkpoints before detrend
+        if times is None:  # the window held the last observations, in order
+            times = range(self._observations - len(objectives) + 1, self._observations + 1)
+        else:
+            times = [int(t) for t in times]
+        self._window = deque(zip(shares, objectives, times, strict=True), maxlen=self.window)
         self._generator.set_state(state["generator_state"])
         warm = state["warm_state"]
         self._warm_state = None if warm is None else {k: v.clone() for k, v in warm.items()}
@@ -455,7 +483,23 @@ class EIAllocator(BudgetAllocator):
         self.last_reason = state["last_reason"]
 
     def __repr__(self) -> str:
+        detrend = ", detrend=True" if self.detrend else ""
         return (
             f"EIAllocator(n_agents={self.n_agents}, window={self.window}, "
-            f"min_share={self.min_share}, acquisition={self.acquisition!r})"
+            f"min_share={self.min_share}, acquisition={self.acquisition!r}{detrend})"
         )
+
+
+def detrended(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``y - (a + b t)`` with ``(a, b)`` the least-squares line of ``y`` on ``t`` (1-D, same
+    length, at least two distinct ``t``): what is left of each objective once the drift
+    over the window is taken out. The residuals sum to zero.
+
+    Examples:
+        >>> t = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
+        >>> detrended(10 * t + torch.tensor([1.0, -1.0, 1.0, -1.0], dtype=torch.float64), t)
+        tensor([ 0.7000, -1.1000,  1.1000, -0.7000], dtype=torch.float64)
+    """
+    design = torch.stack([torch.ones_like(t), t], -1)
+    coefficients = torch.linalg.lstsq(design, y.unsqueeze(-1)).solution
+    return y - (design @ coefficients).squeeze(-1)

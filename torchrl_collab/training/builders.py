@@ -251,7 +251,7 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
 
     The one place an allocator is built from a config: an :class:`EIAllocator`
     (``allocator_window``, ``min_share``, ``acquisition``, ``reward_weight``,
-    ``cost_weight``, ``seed``; held for ``allocation_period`` iterations a proposal by a
+    ``cost_weight``, ``seed``, ``allocator_detrend``; held for ``allocation_period`` iterations a proposal by a
     :class:`HeldAllocator` when that is above 1) for ``safe_happo`` and ``macpo``, a
     :class:`UniformAllocator` for ``uca``; with ``fixed_shares`` a
     :class:`FixedAllocator` of those shares instead of the EI allocator (``min_share``
@@ -291,6 +291,7 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         reward_weight=config.reward_weight,
         cost_weight=config.cost_weight,
         seed=config.seed,
+        detrend=config.allocator_detrend,
     )
     if config.allocation_period > 1:
         allocator = HeldAllocator(allocator, config.allocation_period)

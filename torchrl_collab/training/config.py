@@ -205,6 +205,14 @@ class TrainConfig:
         },
     )
     allocator_window: int = field(default=10, metadata={"help": "W: GP sliding window"})
+    allocator_detrend: bool = field(
+        default=False,
+        metadata={
+            "help": "EI models F net of its linear drift over the window (EIAllocator("
+            "detrend=True)): the drift of F as the policies learn is not credited to the "
+            "shares tried meanwhile; off: the paper's GP on F"
+        },
+    )
     allocation_period: int = field(
         default=1,
         metadata={
@@ -306,6 +314,11 @@ class TrainConfig:
         for name in positive_int:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{_flag(name)} must be >= 1, got {getattr(self, name)}")
+        if self.allocator_detrend and self.allocator_window < 3:
+            raise ValueError(
+                "--allocator-detrend fits a line over the window: --allocator-window must be "
+                f">= 3, got {self.allocator_window}"
+            )
         positive = ("actor_lr", "critic_lr", "clip_epsilon", "max_grad_norm", "target_kl")
         for name in positive:
             if not getattr(self, name) > 0:
