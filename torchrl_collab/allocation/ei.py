@@ -498,7 +498,7 @@ def detrended(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     Examples:
         >>> t = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
         >>> detrended(10 * t + torch.tensor([1.0, -1.0, 1.0, -1.0], dtype=torch.float64), t)
-        tensor([ 0.7000, -1.1000,  1.1000, -0.7000], dtype=torch.float64)
+        tensor([ 0.4000, -1.2000,  1.2000, -0.4000], dtype=torch.float64)
     """
     design = torch.stack([torch.ones_like(t), t], -1)
     coefficients = torch.linalg.lstsq(design, y.unsqueeze(-1)).solution
