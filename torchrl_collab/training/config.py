@@ -83,8 +83,9 @@ class TrainConfig:
             "help": f"one of {TEAM_NAMES}: the paper's two identical robots, or 'hetero' (the "
             "second robot slower, 60 %% of the speed bounds, and less agile, 40 %% of the "
             "force and torque limits), or 'follower' (a weak second robot, half the speed "
-            "bounds and 15 %% of the force limits, that the first drags: "
-            "torchrl_collab.envs.TEAMS)"
+            "bounds and 15 %% of the force limits, that the first drags), or 'cart' (a second "
+            "robot bolted to the rod with its drive all but off, towed by the first; train it "
+            "with --opposing-weight 0): torchrl_collab.envs.TEAMS"
         },
     )
     tracking: str = field(
