@@ -328,6 +328,25 @@ def test_exposes_model_and_frame_skip_for_benchmarks():
     assert env.mj_model.opt.timestep == pytest.approx(0.0175)
 
 
+def test_the_physics_runs_beside_torch_on_one_thread():
+    # torch's OpenMP workers would spin on MuJoCo's cores (torchrl_collab.threads)
+    env = TransportEnv("gate", num_envs=2, seed=0)
+    seen, advance = [], env.controller.advance
+
+    def counting_advance(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return advance(*args, **kwargs)
+
+    env.controller.advance = counting_advance
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        env.rollout(3)
+        assert seen == [1, 1, 1] and torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_collector_runs_the_env():
     from torchrl.collectors import Collector
 

@@ -131,3 +131,31 @@ def test_progress_bar_names_the_adapters_env_or_the_scene():
         assert bar.desc == desc
         bar.close()
     assert _progress(TrainConfig(progress=False), 0, "x") is None
+
+
+def test_collection_runs_torch_on_one_thread_and_the_update_on_num_threads(tmp_path):
+    # torch's idle OpenMP workers spin beside MuJoCo's threads (torchrl_collab.threads)
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        trainer, env = _trainer(tmp_path, num_threads=2)
+        seen = {"update": set(), "physics": set()}
+        controller = env.base_env.controller
+        advance = controller.advance
+
+        class CountingUpdate(PoisonOnce):  # poisons nothing; notes the thread count
+            def __call__(self, batch, budgets):
+                seen["update"].add(torch.get_num_threads())
+                return self.update(batch, budgets)
+
+        def counting_advance(*args, **kwargs):
+            seen["physics"].add(torch.get_num_threads())
+            return advance(*args, **kwargs)
+
+        trainer.update = CountingUpdate(trainer.update, poisoned_calls=())
+        controller.advance = counting_advance
+        trainer.train()
+        assert seen == {"update": {2}, "physics": {1}}
+        assert torch.get_num_threads() == 3  # restored
+    finally:
+        torch.set_num_threads(before)

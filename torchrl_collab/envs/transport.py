@@ -37,6 +37,7 @@ from torchrl_collab.envs.team import (
     make_team,
     payload_segments,
 )
+from torchrl_collab.threads import torch_threads
 
 #: Robot choices: ``"planar"`` velocity bases, or ``"go2"`` quadrupeds on legs.
 ROBOTS = ("planar", "go2")
@@ -436,6 +437,10 @@ class TransportEnv(EnvBase):
 
     # ----------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        with torch_threads(1):  # the cores are MuJoCo's (torchrl_collab.threads)
+            return self._reset_envs(tensordict)
+
+    def _reset_envs(self, tensordict: TensorDictBase | None) -> TensorDictBase:
         reset = None if tensordict is None else tensordict.get("_reset", None)
         if reset is None:
             ids = torch.arange(self.num_envs)
@@ -503,6 +508,12 @@ class TransportEnv(EnvBase):
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # torch's small ops run inline: its idle OpenMP workers would otherwise spin beside
+        # the physics on MuJoCo's cores (torchrl_collab.threads)
+        with torch_threads(1):
+            return self._step_envs(tensordict)
+
+    def _step_envs(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(("agents", "action"))
         if action.shape[-3:] != (self.num_envs, self.n_agents, 3):
             raise ValueError(

@@ -136,7 +136,13 @@ class TrainConfig:
             "--collector-backend ray; empty: start a local Ray instance"
         },
     )
-    num_threads: int = field(default=0, metadata={"help": "MuJoCo threads (0: all CPUs)"})
+    num_threads: int = field(
+        default=0,
+        metadata={
+            "help": "CPU threads of the run: MuJoCo's while collecting, torch's while "
+            "updating (0: all CPUs)"
+        },
+    )
     logger: str = field(default="csv", metadata={"help": f"one of {LOGGERS}"})
     eval_trials: int = field(default=100, metadata={"help": "trials of the final evaluation"})
     eval_seed: int = field(default=-1, metadata={"help": "default: 10_000 + seed (unseen)"})

@@ -47,6 +47,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 
 from torchrl_collab.allocation import BudgetAllocator
+from torchrl_collab.threads import torch_threads
 from torchrl_collab.training.adapters import (
     EPISODE_COST,
     EPISODE_REWARD,
@@ -139,6 +140,9 @@ class Trainer:
                     "env other than the transport env."
                 )
         self.worker_envs = worker_envs
+        #: torch threads of the update: ``--num-threads``, or all torch has (0); collection
+        #: runs torch on one (:mod:`torchrl_collab.threads`)
+        self.update_threads = config.num_threads or torch.get_num_threads()
         self.collector = None  # the collector of the train() in progress
         self._collection_policy = None  # what the workers collect with (see _cpu_policy)
         self.run_dir = Path(config.run_dir or f"runs/{config.method}_{config.scene}_s{config.seed}")
@@ -175,11 +179,14 @@ class Trainer:
                 tick = time.perf_counter()
                 while True:
                     sync_s = self.sync_weights()  # the workers collect with the current policy
-                    batch = self.next_batch(batches)
+                    # collecting, the cores are MuJoCo's; updating, torch's (threads.py)
+                    with torch_threads(1):
+                        batch = self.next_batch(batches)
                     if batch is None:
                         break
                     collected = time.perf_counter()
-                    row = self.iteration(batch)
+                    with torch_threads(self.update_threads):
+                        row = self.iteration(batch)
                     now = time.perf_counter()
                     row.update(
                         time_collect_s=collected - tick - sync_s,
