@@ -660,12 +660,34 @@ def test_scene_defaults_table_holds_valid_fields_for_every_scene():
 
 
 def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
+    from torchrl_collab.training.config import LONG_ROLLOUTS
+
     forest = parse_config(["--scene", "forest"], description="", defaults=TrainConfig())
     assert forest.range_rays == 24 and forest.entropy_coeff == 0.0
-    assert forest.scene_defaults == {"range_rays": 24, "entropy_coeff": 0.0}
+    assert forest.scene_defaults == {**LONG_ROLLOUTS, "range_rays": 24, "entropy_coeff": 0.0}
     bonus = ["--scene", "forest", "--entropy-coeff", "0.01"]
     explicit = parse_config(bonus, description="", defaults=TrainConfig())
-    assert explicit.entropy_coeff == 0.01 and explicit.scene_defaults == {"range_rays": 24}
+    assert explicit.entropy_coeff == 0.01
+    assert explicit.scene_defaults == {**LONG_ROLLOUTS, "range_rays": 24}
+
+
+@pytest.mark.parametrize("scene", ["gate_narrow", "corridor", "forest"])
+def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
+    # the gate trains 3M frames of 25-step rollouts with a margin; the README's rows of
+    # these scenes were trained with 100-step rollouts, 8.1M frames and no margin
+    config = parse_config(["--scene", scene], description="", defaults=TrainConfig())
+    assert (config.rollout_steps, config.total_frames, config.clearance_margin) == (
+        100,
+        8_100_000,
+        0.0,
+    )
+    gate = parse_config([], description="", defaults=TrainConfig())
+    assert (gate.rollout_steps, gate.total_frames, gate.clearance_margin) == (25, 3_000_000, 0.1)
+    assert gate.clearance_weight == 5.0 and gate.scene_defaults == {}
+    frames = parse_config(
+        ["--scene", scene, "--total-frames", "50"], description="", defaults=TrainConfig()
+    )
+    assert frames.total_frames == 50 and "total_frames" not in frames.scene_defaults
     gate = parse_config(["--scene", "gate"], description="", defaults=TrainConfig())
     assert gate.entropy_coeff == TrainConfig().entropy_coeff == 0.01
 

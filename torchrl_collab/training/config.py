@@ -39,6 +39,18 @@ ROBOT_NAMES = ROBOTS
 TRACKINGS = ("ideal", "legged")
 TEAM_NAMES = tuple(TEAMS)
 
+#: The recipe the narrow gate, the corridor and the forest were trained and measured with
+#: (README, *Beyond the gate*): 100-step rollouts, 8.1M frames, no clearance margin. The
+#: gate's defaults moved to 25-step rollouts, 3M frames and a margin weighed like a contact
+#: (as few collisions over 500 trials, in 7 minutes where the old recipe took 18: README,
+#: *the time to solve*); those scenes keep the recipe their results come from until they
+#: are rerun.
+LONG_ROLLOUTS: dict[str, object] = {
+    "rollout_steps": 100,
+    "total_frames": 8_100_000,
+    "clearance_margin": 0.0,
+}
+
 #: Settings of each scene that differ from the recipes' defaults, applied by
 #: :func:`parse_config` to the flags a user did not set (see the module's docstring);
 #: entries come from training runs (README, *Beyond the gate*). The forest's 24 range
@@ -50,7 +62,9 @@ TEAM_NAMES = tuple(TEAMS)
 #: evaluation's collisions fell from 20 % to 13 % at the same 8.1M frames.
 SCENE_DEFAULTS: dict[str, dict[str, object]] = {
     **{scene: {} for scene in SCENE_NAMES},
-    "forest": {"range_rays": 24, "entropy_coeff": 0.0},
+    "gate_narrow": dict(LONG_ROLLOUTS),
+    "corridor": dict(LONG_ROLLOUTS),
+    "forest": {**LONG_ROLLOUTS, "range_rays": 24, "entropy_coeff": 0.0},
 }
 
 
@@ -64,11 +78,15 @@ class TrainConfig:
     touching collision point per step) the default limit of 0.5 allows one
     point-step of contact in ten episodes.
 
-    The defaults are the ones that solve the gate on a 2-core CPU (see the
-    README's results). They depart from the paper's update in one place: each
+    The defaults are the gate's fastest recipe on a 2-core CPU (README, *the time
+    to solve*): 3M frames of 25-step rollouts (more updates and multiplier steps per
+    frame), about 7 minutes. They depart from the paper in two places: each
     multiplier step is bounded (``lagrangian_max_step``), so a large ``alpha``
     keeps pressing on a small late violation without an early spike of lambda
-    that freezes learning.
+    that freezes learning; and training prices a clearance margin
+    (``clearance_margin``, ``clearance_weight``: a team part within 0.1 m of an
+    obstacle costs as much as one contact point), which the evaluation does not
+    count. The other scenes keep their recipe (:data:`LONG_ROLLOUTS`).
     """
 
     method: str = field(default="safe_happo", metadata={"cli": False})
@@ -102,9 +120,9 @@ class TrainConfig:
             "e.g. a planar run to fine-tune on --robot go2"
         },
     )
-    total_frames: int = field(default=8_100_000, metadata={"help": "env steps in all"})
+    total_frames: int = field(default=3_000_000, metadata={"help": "env steps in all"})
     num_envs: int = field(default=300, metadata={"help": "parallel envs (300 in the paper)"})
-    rollout_steps: int = field(default=100, metadata={"help": "steps per env per iteration"})
+    rollout_steps: int = field(default=25, metadata={"help": "steps per env per iteration"})
     seed: int = 0
     run_dir: str = field(default="", metadata={"help": "default: runs/<method>_<scene>_s<seed>"})
     resume: str = field(default="", metadata={"help": "continue the run in this directory"})
@@ -251,7 +269,7 @@ class TrainConfig:
         metadata={"help": "coefficient of the cost folded into the reward (happo, mappo)"},
     )
     clearance_margin: float = field(
-        default=0.0,
+        default=0.1,
         metadata={
             "help": "training only: a robot or the payload within this distance (m) of an "
             "obstacle at the end of a step costs --clearance-weight (a safety margin, not "
@@ -259,7 +277,11 @@ class TrainConfig:
         },
     )
     clearance_weight: float = field(
-        default=1.0, metadata={"help": "w_k: cost of one team part within the margin, per step"}
+        default=5.0,
+        metadata={
+            "help": "w_k: cost of one team part within the margin, per step (5: one contact "
+            "point's w_c)"
+        },
     )
 
     # optimisation (HARL's defaults where they exist)
