@@ -669,6 +669,8 @@ def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
     explicit = parse_config(bonus, description="", defaults=TrainConfig())
     assert explicit.entropy_coeff == 0.01
     assert explicit.scene_defaults == {**LONG_ROLLOUTS, "range_rays": 24}
+    gate = parse_config(["--scene", "gate"], description="", defaults=TrainConfig())
+    assert gate.entropy_coeff == TrainConfig().entropy_coeff == 0.01
 
 
 @pytest.mark.parametrize("scene", ["gate_narrow", "corridor", "forest"])
@@ -688,8 +690,6 @@ def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
         ["--scene", scene, "--total-frames", "50"], description="", defaults=TrainConfig()
     )
     assert frames.total_frames == 50 and "total_frames" not in frames.scene_defaults
-    gate = parse_config(["--scene", "gate"], description="", defaults=TrainConfig())
-    assert gate.entropy_coeff == TrainConfig().entropy_coeff == 0.01
 
 
 def test_resume_takes_only_execution_settings_from_the_command_line(tmp_path):

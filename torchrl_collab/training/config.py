@@ -42,9 +42,9 @@ TEAM_NAMES = tuple(TEAMS)
 #: The recipe the narrow gate, the corridor and the forest were trained and measured with
 #: (README, *Beyond the gate*): 100-step rollouts, 8.1M frames, no clearance margin. The
 #: gate's defaults moved to 25-step rollouts, 3M frames and a margin weighed like a contact
-#: (as few collisions over 500 trials, in 7 minutes where the old recipe took 18: README,
-#: *the time to solve*); those scenes keep the recipe their results come from until they
-#: are rerun.
+#: (0.47 % collisions over 500 trials per seed against the old recipe's 0.32 %, not a
+#: significant difference, in 7 minutes where it took 18: README, *the time to solve*);
+#: those scenes keep the recipe their results come from until they are rerun.
 LONG_ROLLOUTS: dict[str, object] = {
     "rollout_steps": 100,
     "total_frames": 8_100_000,
