@@ -111,6 +111,9 @@ NON_DEFAULT = dict(
     cost_penalty=2.0,
     clearance_margin=0.08,
     clearance_weight=2.0,
+    hard_start_fraction=0.4,
+    hard_start_clearance=0.2,
+    hard_start_capacity=64,
     opposing_weight=0.0,
     actor_lr=1e-3,
     critic_lr=2e-3,
@@ -447,6 +450,17 @@ CHECKS = {
         and "clearance" not in str(b("safe_happo").recorded["evaluate"]["env_kwargs"])
     ),
     "clearance_weight": lambda b, v: _clearance(b("mappo").env)[0][1] == v,
+    "hard_start_fraction": lambda b, v: (
+        b("safe_happo").env.base_env.hard_starts.settings.fraction == v
+        and b("mappo").env.base_env.hard_starts.settings.fraction == v
+        and "hard_starts" not in str(b("safe_happo").recorded["evaluate"]["env_kwargs"])
+    ),
+    "hard_start_clearance": lambda b, v: (
+        b("safe_happo").env.base_env.hard_starts.settings.clearance == v
+    ),
+    "hard_start_capacity": lambda b, v: (
+        b("safe_happo").env.base_env.hard_starts.settings.capacity == v
+    ),
     "opposing_weight": lambda b, v: (
         _opposing(b("safe_happo").env) == _opposing(b("happo").env) == [v]
     ),
@@ -675,21 +689,41 @@ def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
 
 @pytest.mark.parametrize("scene", ["gate_narrow", "corridor", "forest"])
 def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
-    # the gate trains 3M frames of 25-step rollouts with a margin; the README's rows of
-    # these scenes were trained with 100-step rollouts, 8.1M frames and no margin
+    # the gate trains 3M frames of 25-step rollouts with a margin and hard-start replay; the
+    # README's rows of these scenes were trained with 100-step rollouts, 8.1M frames, no
+    # margin and uniform starts
     config = parse_config(["--scene", scene], description="", defaults=TrainConfig())
     assert (config.rollout_steps, config.total_frames, config.clearance_margin) == (
         100,
         8_100_000,
         0.0,
     )
+    assert config.hard_start_fraction == 0.0
     gate = parse_config([], description="", defaults=TrainConfig())
     assert (gate.rollout_steps, gate.total_frames, gate.clearance_margin) == (25, 3_000_000, 0.1)
+    assert gate.hard_start_fraction == 0.25
     assert gate.clearance_weight == 5.0 and gate.scene_defaults == {}
     frames = parse_config(
         ["--scene", scene, "--total-frames", "50"], description="", defaults=TrainConfig()
     )
     assert frames.total_frames == 50 and "total_frames" not in frames.scene_defaults
+
+
+def test_a_config_saved_before_a_field_existed_loads_as_it_ran(tmp_path):
+    import json
+
+    from torchrl_collab.training.config import ADDED_LATER
+
+    path = tmp_path / "config.json"
+    TrainConfig(num_envs=8, hard_start_fraction=0.3).save(path)
+    assert TrainConfig.load(path).hard_start_fraction == 0.3  # saved: kept
+    old = {k: v for k, v in json.loads(path.read_text()).items() if k not in ADDED_LATER}
+    path.write_text(json.dumps(old))
+    loaded = TrainConfig.load(path)
+    # a run from before the margin and the replay resumes without them, not with today's
+    assert (loaded.clearance_margin, loaded.hard_start_fraction) == (0.0, 0.0)
+    assert TrainConfig().hard_start_fraction > 0 and TrainConfig().clearance_margin > 0
+    assert loaded.num_envs == 8
 
 
 def test_resume_takes_only_execution_settings_from_the_command_line(tmp_path):

@@ -22,6 +22,7 @@ from torchrl_collab.envs.scenes import (
     gate_narrow,
     make_scene,
 )
+from torchrl_collab.envs.starts import HardStartReplay
 from torchrl_collab.envs.team import (
     CART,
     SLOW_ROBOT,
@@ -45,6 +46,7 @@ from torchrl_collab.envs.transport import ROBOT_FEATURES, ROBOTS, TransportEnv
 
 __all__ = [
     "ClearanceCost",
+    "HardStartReplay",
     "CollisionCost",
     "CostPenalty",
     "DestinationReward",

@@ -29,6 +29,7 @@ from torchrl_collab.envs.controllers import (
 )
 from torchrl_collab.envs.ranging import PlanarRangeFinders
 from torchrl_collab.envs.scenes import ObstacleGeometry, SceneLayout, TransportScene, make_scene
+from torchrl_collab.envs.starts import HardStartBuffer, HardStartReplay
 from torchrl_collab.envs.team import (
     PlanarTeamModel,
     TeamSpec,
@@ -129,7 +130,9 @@ class TransportEnv(EnvBase):
     default, so the team often starts side by side) and each robot's heading in
     its ``robot_yaw_range``; scenes with movable obstacles draw a new layout (a
     scene family, e.g. :func:`~torchrl_collab.envs.scenes.gate_family`, also the
-    obstacles' sizes and headings and the destination, per env).
+    obstacles' sizes and headings and the destination, per env). With ``hard_starts``
+    a share of the resets replays, jittered, the start (and layout) of an earlier episode
+    that touched an obstacle or passed near one (:mod:`~torchrl_collab.envs.starts`).
 
     Physics failures (a MuJoCo error or warning, or a non-finite state) in some
     simulations restore those simulations to their state before the step,
@@ -169,6 +172,10 @@ class TransportEnv(EnvBase):
             (:class:`~torchrl_collab.envs.clearance.TeamClearance`; what
             :class:`~torchrl_collab.envs.transforms.ClearanceCost` reads).
         clearance_cutoff: the largest clearance reported, in m.
+        hard_starts: a training-time curriculum,
+            :class:`~torchrl_collab.envs.starts.HardStartReplay`: draw a share of the
+            resets from the starts of episodes that touched an obstacle or passed near one
+            (``None``: every start uniform).
 
     Examples:
         >>> import torch
@@ -206,6 +213,7 @@ class TransportEnv(EnvBase):
         contact_positions: bool = False,
         clearance: bool = False,
         clearance_cutoff: float = 1.0,
+        hard_starts: HardStartReplay | None = None,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -249,6 +257,22 @@ class TransportEnv(EnvBase):
         self.range_cutoff = range_cutoff
         self.contact_positions = bool(contact_positions)
         self.report_clearance, self.clearance_cutoff = bool(clearance), float(clearance_cutoff)
+        if hard_starts is not None and not isinstance(hard_starts, HardStartReplay):
+            raise ValueError(
+                f"hard_starts must be None or a HardStartReplay, got {type(hard_starts).__name__}"
+            )
+        self.hard_starts = (
+            HardStartBuffer(
+                hard_starts,
+                self.scene.start,
+                self.scene.heading_range,
+                self.scene.robot_yaw_range,
+            )
+            if hard_starts is not None
+            else None
+        )
+        # the hard-start criterion measures clearances whether or not they are reported
+        self._near = hard_starts.clearance if hard_starts is not None else 0.0
 
         self.mjcf_model = self._build_mjcf(physics_timestep)
         self.mj_model = mujoco.MjModel.from_xml_string(
@@ -338,7 +362,7 @@ class TransportEnv(EnvBase):
                 rod_radius=self.team.payload_radius,
                 cutoff=self.clearance_cutoff,
             )
-            if self.report_clearance
+            if self.report_clearance or self._near > 0
             else None
         )
         self._movable_columns = len(self.scene.obstacles) + torch.arange(len(self._movable_names))
@@ -358,6 +382,8 @@ class TransportEnv(EnvBase):
         self._collision = torch.zeros(B, n, 4)
         self._payload_collision = torch.zeros(B, 1)
         self._fell = torch.zeros(B, n, 1, dtype=torch.bool)
+        self._start: TensorDict | None = None  # each env's start (with a hard-start replay)
+        self._episode_hard = torch.zeros(B, dtype=torch.bool)
         # robot i's observation lists robots i, i+1, ..., i-1: blocks.index_select(1, _cyclic)
         # holds them row after row ([B, n * n, F], viewed as [B, n, n * F])
         self._cyclic = ((torch.arange(n)[:, None] + torch.arange(n)[None, :]) % n).reshape(-1)
@@ -452,12 +478,10 @@ class TransportEnv(EnvBase):
 
     def _place(self, ids: torch.Tensor) -> None:
         """Reset simulations ``ids`` to fresh random initial states."""
-        k, n, gen = len(ids), self.n_agents, self._generator
         ids_np = ids.numpy()
         self.batch.reset(ids_np, stage=mujoco.mjtStage.mjSTAGE_NONE)
-        centre = self.scene.start.sample(k, gen)
-        heading = _uniform((k,), self.scene.heading_range, gen)
-        yaw = _uniform((k, n), self.scene.robot_yaw_range, gen)
+        start = self._draw_starts(ids)
+        centre, heading, yaw = start["centre"], start["heading"], start["yaw"]
         cos, sin = heading.cos()[:, None], heading.sin()[:, None]
         ax, ay = self._anchors[:, 0], self._anchors[:, 1]
         robots = torch.stack(
@@ -466,7 +490,7 @@ class TransportEnv(EnvBase):
         rows = ids[:, None]
         self.team_model.place(self._qpos, rows, robots, yaw, centre, heading)
         if self._movable_names:
-            self._place_obstacles(ids, self.scene.sample_layout(k, gen))
+            self._place_obstacles(ids, SceneLayout(**start["layout"].to_dict()))
         self.batch.forward(ids_np)
         self.controller.reset(ids)
         self._step_count[ids] = 0
@@ -477,6 +501,36 @@ class TransportEnv(EnvBase):
         self._fell[ids] = False
         if self.contact_positions:
             self._contact_xy[ids] = 0.0
+
+    def _draw_starts(self, ids: torch.Tensor) -> TensorDict:
+        """Initial states of simulations ``ids`` (:mod:`~torchrl_collab.envs.starts`): the
+        scene's uniform draw, part of it replaced by recorded hard starts when the env has
+        a hard-start replay, which first records the hard episodes that end here."""
+        k, gen = len(ids), self._generator
+        fields = {
+            "centre": self.scene.start.sample(k, gen),
+            "heading": _uniform((k,), self.scene.heading_range, gen),
+            "yaw": _uniform((k, self.n_agents), self.scene.robot_yaw_range, gen),
+        }
+        if self._movable_names:
+            layout = self.scene.sample_layout(k, gen)
+            if isinstance(layout, torch.Tensor):
+                layout = SceneLayout(centre=layout)
+            fields["layout"] = TensorDict(
+                {f: v for f, v in vars(layout).items() if v is not None}, batch_size=[k]
+            )
+        start = TensorDict(fields, batch_size=[k])
+        if self.hard_starts is None:
+            return start
+        if self._start is None:  # the first reset places every simulation
+            self._start = start[torch.zeros(self.num_envs, dtype=torch.long)].clone()
+        else:
+            finished = self._step_count[ids, 0] > 0  # an episode ran since the last reset
+            self.hard_starts.record(self._start[ids], self._episode_hard[ids] & finished)
+        start, _ = self.hard_starts.draw(start, gen)
+        self._start[ids] = start
+        self._episode_hard[ids] = False
+        return start
 
     def _place_obstacles(self, ids: torch.Tensor, layout: torch.Tensor | SceneLayout) -> None:
         """Write a drawn layout into the per-env model values of simulations ``ids``."""
@@ -695,8 +749,15 @@ class TransportEnv(EnvBase):
             robots_clear, payload_clear = self.clearance(
                 position, yaw.squeeze(-1), payload_position, payload[:, 2]
             )
-            agents["clearance"] = robots_clear.unsqueeze(-1)
-            out["payload"]["clearance"] = payload_clear.unsqueeze(-1)
+            if self.report_clearance:
+                agents["clearance"] = robots_clear.unsqueeze(-1)
+                out["payload"]["clearance"] = payload_clear.unsqueeze(-1)
+        if self.hard_starts is not None and reset_ids is None:
+            hard = (self._collision.flatten(1) > 0).any(-1) | (self._payload_collision[:, 0] > 0)
+            if self._near > 0:
+                near = torch.minimum(robots_clear.min(-1).values, payload_clear) < self._near
+                hard = hard | near
+            self._episode_hard |= hard
         if self.contact_positions:
             robots_xy = self._contact_xy[:, : 4 * n].reshape(B, n, 4, 2).clone()
             agents["contact_position"] = robots_xy

@@ -24,6 +24,7 @@ from torchrl_collab.allocation import (
 from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
 from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, forest, make_scene
+from torchrl_collab.envs.starts import HardStartReplay
 from torchrl_collab.envs.team import make_team
 from torchrl_collab.envs.transport import ROBOT_FEATURES
 from torchrl_collab.modules import make_agent_actors, make_critic
@@ -78,12 +79,19 @@ def build_env(
     """The training env: :func:`make_env` on :func:`build_scene` (the scene or its family),
     with the config's team (:data:`~torchrl_collab.envs.TEAMS`) and the robots'
     :func:`sensing_kwargs`, with the cost penalty if the method is reward-only and the
-    clearance cost if ``clearance_margin`` is set (training only: the evaluation builds
-    its own env, without it)."""
+    clearance cost if ``clearance_margin`` is set and the hard-start replay if
+    ``hard_start_fraction`` is (training only: the evaluation builds its own env, without
+    them)."""
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
     extra = {}
     if config.tracking == "legged":  # planar bases that follow commands as the Go2 does
         extra["controller"] = PlanarVelocityController(lag=LEGGED_TRACKING)
+    if config.hard_start_fraction:
+        extra["hard_starts"] = HardStartReplay(
+            config.hard_start_fraction,
+            capacity=config.hard_start_capacity,
+            clearance=config.hard_start_clearance,
+        )
     return make_env(
         build_scene(config),
         team=make_team(config.team),

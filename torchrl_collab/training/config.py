@@ -40,15 +40,16 @@ TRACKINGS = ("ideal", "legged")
 TEAM_NAMES = tuple(TEAMS)
 
 #: The recipe the narrow gate, the corridor and the forest were trained and measured with
-#: (README, *Beyond the gate*): 100-step rollouts, 8.1M frames, no clearance margin. The
-#: gate's defaults moved to 25-step rollouts, 3M frames and a margin weighed like a contact
-#: (0.47 % collisions over 500 trials per seed against the old recipe's 0.32 %, not a
-#: significant difference, in 7 minutes where it took 18: README, *the time to solve*);
-#: those scenes keep the recipe their results come from until they are rerun.
+#: (README, *Beyond the gate*): 100-step rollouts, 8.1M frames, no clearance margin, uniform
+#: starts. The gate's defaults moved to 25-step rollouts, 3M frames, a margin weighed like a
+#: contact and a quarter of the resets replaying hard starts (README, *the time to solve*
+#: and *Hard starts*); those scenes keep the recipe their results come from until they are
+#: rerun.
 LONG_ROLLOUTS: dict[str, object] = {
     "rollout_steps": 100,
     "total_frames": 8_100_000,
     "clearance_margin": 0.0,
+    "hard_start_fraction": 0.0,
 }
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
@@ -80,13 +81,15 @@ class TrainConfig:
 
     The defaults are the gate's fastest recipe on a 2-core CPU (README, *the time
     to solve*): 3M frames of 25-step rollouts (more updates and multiplier steps per
-    frame), about 7 minutes. They depart from the paper in two places: each
+    frame), about 7 minutes. They depart from the paper in three places: each
     multiplier step is bounded (``lagrangian_max_step``), so a large ``alpha``
     keeps pressing on a small late violation without an early spike of lambda
-    that freezes learning; and training prices a clearance margin
+    that freezes learning; training prices a clearance margin
     (``clearance_margin``, ``clearance_weight``: a team part within 0.1 m of an
     obstacle costs as much as one contact point), which the evaluation does not
-    count. The other scenes keep their recipe (:data:`LONG_ROLLOUTS`).
+    count; and a quarter of the training resets replay the starts of episodes that
+    came within 0.1 m of an obstacle (``hard_start_fraction``), where the evaluation's
+    starts are uniform. The other scenes keep their recipe (:data:`LONG_ROLLOUTS`).
     """
 
     method: str = field(default="safe_happo", metadata={"cli": False})
@@ -283,6 +286,22 @@ class TrainConfig:
             "point's w_c)"
         },
     )
+    hard_start_fraction: float = field(
+        default=0.25,
+        metadata={
+            "help": "training only: share of the resets drawn from the starts of training "
+            "episodes that touched an obstacle or came within --hard-start-clearance of one, "
+            "jittered (torchrl_collab.envs.starts.HardStartReplay; the evaluation's starts "
+            "stay uniform); 0: every start uniform"
+        },
+    )
+    hard_start_clearance: float = field(
+        default=0.1,
+        metadata={"help": "m: an episode whose team passed this close to an obstacle is hard"},
+    )
+    hard_start_capacity: int = field(
+        default=1024, metadata={"help": "hard starts kept, the oldest dropped first"}
+    )
 
     # optimisation (HARL's defaults where they exist)
     actor_lr: float = 5e-4
@@ -339,6 +358,7 @@ class TrainConfig:
             "epochs",
             "minibatches",
             "num_collectors",
+            "hard_start_capacity",
         )
         for name in positive_int:
             if getattr(self, name) < 1:
@@ -364,6 +384,7 @@ class TrainConfig:
             "clearance_margin",
             "clearance_weight",
             "opposing_weight",
+            "hard_start_clearance",
         )
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -372,6 +393,10 @@ class TrainConfig:
             raise ValueError(
                 f"--lagrangian-max must be > --lagrangian-init "
                 f"({self.lagrangian_init}), got {self.lagrangian_max}"
+            )
+        if not 0 <= self.hard_start_fraction < 1:
+            raise ValueError(
+                f"--hard-start-fraction must be in [0, 1), got {self.hard_start_fraction}"
             )
         for name in ("gamma", "gae_lambda", "forest_narrow_fraction"):
             if not 0 <= getattr(self, name) <= 1:
@@ -504,9 +529,16 @@ class TrainConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
+        """The config saved at ``path``; a field it lacks takes the value such a run had
+        (:data:`ADDED_LATER`), else today's default."""
         data = json.loads(Path(path).read_text())
         known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in known})
+        return cls(**{**ADDED_LATER, **{k: v for k, v in data.items() if k in known}})
+
+
+#: Fields added after runs were saved, with the value a run saved before them trained with:
+#: resuming or evaluating such a run must not switch on what it never had.
+ADDED_LATER: dict[str, object] = {"clearance_margin": 0.0, "hard_start_fraction": 0.0}
 
 
 def check_device(device: str) -> None:
