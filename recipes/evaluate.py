@@ -32,7 +32,9 @@ written is an error before the evaluation runs.
 Prints the row (collision %, arrival %, straightness, time s) and writes it as
 JSON with the keys ``collision_rate``, ``arrival_rate``, ``straightness``,
 ``time_s``, ``trials``, ``scene``, ``robot`` and ``fell_rate`` (a ``fell %`` column is
-printed for a legged team).
+printed for a legged team). ``--clearance`` adds ``closest_approach``: quantiles of each
+trial's smallest distance from the team to an obstacle, a safety margin that the
+collision rate cannot show.
 """
 
 from __future__ import annotations
@@ -110,6 +112,12 @@ def main(argv=None):
         help="record the contact atlas: CSV here (no PATH: beside the JSON row) and its "
         "figure in the PNG of the same name",
     )
+    parser.add_argument(
+        "--clearance",
+        action="store_true",
+        help="also measure each trial's closest approach of the team to an obstacle (m): its "
+        "quantiles in the row (closest_approach), every trial's in the JSON's outcomes",
+    )
     args = parser.parse_args(argv)
     if args.trials < 1:
         parser.error(f"--trials must be >= 1, got {args.trials}")
@@ -162,6 +170,7 @@ def main(argv=None):
             **sensing_kwargs(config),
         },
         contacts=bool(contacts),
+        clearance=args.clearance,
     )
     result.save(out)
     print(result.header())

@@ -85,6 +85,25 @@ def test_row_json_has_the_table_keys(tmp_path):
     assert "outcomes" not in result.row()  # the printed row stays short
 
 
+def test_closest_approach_is_the_gap_beside_the_posts_of_a_team_in_line():
+    # robots 0.31 m wide driving along y = 0 through a 1.5 m gate: 0.75 - 0.155 m from a post
+    result = evaluate(forward, scene=_fixed_gate(0.0), trials=2, seed=0, clearance=True)
+    assert result.closest_approach == pytest.approx(torch.full((2,), 0.595), abs=0.01)
+    row = result.row()
+    assert row["closest_approach"]["min_m"] == pytest.approx(0.595, abs=0.01)
+    assert row["closest_approach"]["trials_under_10cm"] == 0
+    assert result.outcomes()["closest_approach_m"] == pytest.approx([0.595] * 2, abs=0.01)
+
+
+def test_closest_approach_of_a_colliding_team_is_contact():
+    result = evaluate(forward, scene=_fixed_gate(math.pi / 2), trials=2, seed=0, clearance=True)
+    assert result.collided.all()
+    assert (result.closest_approach < 0.005).all()  # touching (or slightly inside) a post
+    assert result.row()["closest_approach"]["trials_under_5cm"] == 2
+    with pytest.raises(ValueError, match="clearance=True"):
+        evaluate(still, trials=1, seed=0).approach_summary()
+
+
 def test_bad_trials():
     with pytest.raises(ValueError, match="trials"):
         evaluate(still, trials=0)

@@ -56,7 +56,10 @@ class EvaluationResult:
     scene has none), ``obstacles`` every obstacle as each trial simulated it,
     ``contacts`` the contact atlas (``None`` unless ``evaluate(..., contacts=True)``),
     ``scene_spec`` the scene itself (a variant or a family, not only a name),
-    ``seed`` the seed of the initial positions.
+    ``seed`` the seed of the initial positions, ``closest_approach`` ``[trials]`` each
+    trial's smallest clearance of the team (robots' footprints and the payload) to an
+    obstacle over its episode, start included, in m (negative: overlapping; ``None``
+    unless ``evaluate(..., clearance=True)``).
     """
 
     scene: str
@@ -79,11 +82,14 @@ class EvaluationResult:
     contacts: ContactAtlas | None = field(default=None, repr=False)
     scene_spec: TransportScene | None = field(default=None, repr=False)
     seed: int | None = None
+    closest_approach: torch.Tensor | None = field(default=None, repr=False)
 
     def row(self) -> dict:
         """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
         ``trials``, ``scene``, ``robot``, ``fell_rate`` (and ``reached_rate``: arrivals,
-        collided or not), and ``eval_seed``, the seed of the initial positions."""
+        collided or not), and ``eval_seed``, the seed of the initial positions; with the
+        closest approaches measured, also their :meth:`approach_summary` under
+        ``closest_approach``."""
         keys = (
             "collision_rate",
             "arrival_rate",
@@ -101,7 +107,38 @@ class EvaluationResult:
             if k in keys
         }
         row["eval_seed"] = self.seed
+        if self.closest_approach is not None:
+            row["closest_approach"] = self.approach_summary()
         return row
+
+    def approach_summary(self) -> dict[str, float | int]:
+        """Quantiles of :attr:`closest_approach` (m, 4 decimals: ``min_m``, ``q01_m``,
+        ``q05_m``, ``median_m``, by ``torch.quantile``'s linear interpolation) and the trials
+        that came closer than 5 and 10 cm (``trials_under_5cm``, ``trials_under_10cm``).
+
+        Examples:
+            >>> import torch
+            >>> result = EvaluationResult(
+            ...     "gate", 4, 0.0, 100.0, 0.9, 5.0, 100.0,
+            ...     collided=torch.zeros(4, dtype=torch.bool), arrived=torch.ones(4, dtype=torch.bool),
+            ...     trial_straightness=torch.ones(4), trial_time_s=torch.ones(4),
+            ...     payload_paths=torch.zeros(4, 1, 2), robot_paths=torch.zeros(4, 1, 2, 2),
+            ...     closest_approach=torch.tensor([0.04, 0.3, 0.2, 0.08]))
+            >>> summary = result.approach_summary()
+            >>> summary["min_m"], summary["median_m"], summary["trials_under_10cm"]
+            (0.04, 0.14, 2)
+        """
+        if self.closest_approach is None:
+            raise ValueError("no closest approaches: evaluate(..., clearance=True) measures them")
+        closest = self.closest_approach.double()
+        q = torch.quantile(closest, torch.tensor([0.0, 0.01, 0.05, 0.5], dtype=torch.float64))
+        names = ("min_m", "q01_m", "q05_m", "median_m")
+        summary: dict[str, float | int] = {
+            k: round(v, 4) for k, v in zip(names, q.tolist(), strict=True)
+        }
+        summary["trials_under_5cm"] = int((closest < 0.05).sum())
+        summary["trials_under_10cm"] = int((closest < 0.1).sum())
+        return summary
 
     def outcomes(self) -> dict[str, list]:
         """What each trial did, as JSON lists in trial order: ``collided`` and ``arrived``
@@ -130,12 +167,15 @@ class EvaluationResult:
         def rounded(values: torch.Tensor) -> list[float]:
             return values.double().round(decimals=4).tolist()  # one batched conversion
 
-        return {
+        out = {
             "collided": self.collided.bool().tolist(),
             "arrived": self.arrived.bool().tolist(),
             "straightness": rounded(self.trial_straightness),
             "time_s": rounded(self.trial_time_s),
         }
+        if self.closest_approach is not None:
+            out["closest_approach_m"] = rounded(self.closest_approach)
+        return out
 
     def markdown(self, method: str = "") -> str:
         """One Table II row: ``| method | collision % | arrival % | straightness | time s |``,
@@ -168,6 +208,7 @@ def evaluate(
     robot: str = "planar",
     env_kwargs: dict | None = None,
     contacts: bool = False,
+    clearance: bool = False,
 ) -> EvaluationResult:
     """Run ``trials`` episodes of ``policy`` (deterministic) and compute the Table II row.
 
@@ -186,6 +227,9 @@ def evaluate(
             (for instance ``team``), which must match what the policy was
             trained on.
         contacts: also record the contact atlas (``result.contacts``).
+        clearance: also measure each trial's closest approach to an obstacle
+            (``result.closest_approach``; clearances above the env's ``clearance_cutoff``,
+            1 m by default, read as the cutoff).
 
     Examples:
         >>> import torch
@@ -201,6 +245,8 @@ def evaluate(
     env_kwargs = dict(env_kwargs or {})
     if contacts:
         env_kwargs["contact_positions"] = True
+    if clearance:
+        env_kwargs["clearance"] = True
     env = make_env(scene, num_envs=trials, seed=seed, robot=robot, **env_kwargs)
     base = env.base_env
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -226,6 +272,17 @@ def evaluate(
     time_s = episode["duration_s"].squeeze(-1)
     steps = torch.arange(done.shape[1])
     after_end = steps[None, :] > first[:, None]
+
+    closest = None
+    if clearance:  # the start's clearance, then each step's up to the episode's end
+
+        def team_clearance(t):
+            return torch.minimum(
+                t["agents", "clearance"].squeeze(-1).amin(-1), t["payload", "clearance"][..., 0]
+            )
+
+        during = team_clearance(nxt).masked_fill(steps[None, :] > first[:, None], math.inf)
+        closest = torch.minimum(team_clearance(td), during.amin(-1))
 
     def paths(start, moved):
         moved = moved.clone()
@@ -253,6 +310,7 @@ def evaluate(
         obstacles=obstacles,
         scene_spec=base.scene,
         seed=seed,
+        closest_approach=closest,
         contacts=ContactAtlas.from_rollout(
             nxt, last_step=first, geometry=obstacles, control_dt=base.control_dt
         )
