@@ -125,7 +125,7 @@ class HardStartBuffer:
     def record(self, starts: TensorDict, hard: torch.Tensor) -> None:
         """Keep the starts ``starts[hard]`` (of episodes that just ended)."""
         if bool(hard.any()):
-            self._starts.extend(starts[hard].clone())
+            self._starts.extend(starts[hard])  # the storage copies them in
 
     def draw(
         self, fresh: TensorDict, generator: torch.Generator
@@ -141,7 +141,7 @@ class HardStartBuffer:
         if not m:
             return fresh, replayed
         index = torch.randint(len(self._starts), (m,), generator=generator)
-        chosen = self._starts[index].clone()
+        chosen = self._starts[index]  # gathered: a copy, not a view of the storage
         s = self.settings
         noise = torch.randn(m, 2, generator=generator, dtype=torch.float64)
         chosen["centre"] = torch.maximum(

@@ -523,7 +523,7 @@ class TransportEnv(EnvBase):
         if self.hard_starts is None:
             return start
         if self._start is None:  # the first reset places every simulation
-            self._start = start[torch.zeros(self.num_envs, dtype=torch.long)].clone()
+            self._start = start[torch.zeros(self.num_envs, dtype=torch.long)]  # a copy
         else:
             finished = self._step_count[ids, 0] > 0  # an episode ran since the last reset
             self.hard_starts.record(self._start[ids], self._episode_hard[ids] & finished)
