@@ -477,7 +477,7 @@ class TransportEnv(EnvBase):
         return self._observe(reset_ids=ids)
 
     def _place(self, ids: torch.Tensor) -> None:
-        """Reset simulations ``ids`` to fresh random initial states."""
+        """Reset simulations ``ids`` to new initial states (:meth:`_draw_starts`)."""
         ids_np = ids.numpy()
         self.batch.reset(ids_np, stage=mujoco.mjtStage.mjSTAGE_NONE)
         start = self._draw_starts(ids)
@@ -532,10 +532,8 @@ class TransportEnv(EnvBase):
         self._episode_hard[ids] = False
         return start
 
-    def _place_obstacles(self, ids: torch.Tensor, layout: torch.Tensor | SceneLayout) -> None:
+    def _place_obstacles(self, ids: torch.Tensor, layout: SceneLayout) -> None:
         """Write a drawn layout into the per-env model values of simulations ``ids``."""
-        if isinstance(layout, torch.Tensor):
-            layout = SceneLayout(centre=layout)
         rows, geoms = ids[:, None], self._movable_ids
         self._geom_pos[rows, geoms, :2] = layout.centre
         if layout.half_size is not None:  # boxes: their collision bounds follow the size
