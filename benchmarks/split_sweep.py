@@ -94,39 +94,46 @@ DEFAULT_COST_WEIGHT = TrainConfig().cost_weight
 
 
 _EI_ARM = re.compile(
-    r"ei(?:_w(?P<w>[0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?))?(?:_k(?P<k>[0-9]+))?(?P<dt>_dt)?"
+    r"ei(?:_w(?P<w>[0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?))?(?:_k(?P<k>[0-9]+))?(?P<drift>_dt|_ta)?"
 )
 
 
-def ei_arm_name(cost_weight: float, period: int = 1, detrend: bool = False) -> str:
+def ei_arm_name(
+    cost_weight: float, period: int = 1, detrend: bool = False, time_aware: bool = False
+) -> str:
     """The EI arm whose objective weighs the cost by ``cost_weight``, that holds each
-    proposal for ``period`` iterations and (``detrend``, suffix ``_dt``) models F net of
-    its drift (``--allocator-detrend``); the defaults leave their part of the name out.
+    proposal for ``period`` iterations and models F's drift over training: net of a line
+    (``detrend``, suffix ``_dt``, ``--allocator-detrend``) or with time as a GP input
+    (``time_aware``, suffix ``_ta``, ``--allocator-time-aware``); the defaults leave their
+    part of the name out.
 
     Examples:
         >>> ei_arm_name(1.0), ei_arm_name(10.0), ei_arm_name(2.5, 10), ei_arm_name(1.0, 5)
         ('ei', 'ei_w10', 'ei_w2.5_k10', 'ei_k5')
-        >>> ei_arm_name(10.0, 10, detrend=True)
-        'ei_w10_k10_dt'
+        >>> ei_arm_name(10.0, 10, detrend=True), ei_arm_name(100.0, 10, time_aware=True)
+        ('ei_w10_k10_dt', 'ei_w100_k10_ta')
     """
     name = "ei" if cost_weight == DEFAULT_COST_WEIGHT else f"ei_w{cost_weight:g}"
     name = name if period == 1 else f"{name}_k{period}"
-    return f"{name}_dt" if detrend else name
+    return f"{name}_dt" if detrend else f"{name}_ta" if time_aware else name
 
 
-def parse_ei_arm(arm: str) -> tuple[float, int, bool] | None:
-    """``(cost_weight, period, detrend)`` of an EI arm's name, ``None`` for any other name.
+def parse_ei_arm(arm: str) -> tuple[float, int, bool, bool] | None:
+    """``(cost_weight, period, detrend, time_aware)`` of an EI arm's name, ``None`` for any
+    other name.
 
     Examples:
         >>> parse_ei_arm("ei_w10_k10"), parse_ei_arm("ei_dt"), parse_ei_arm("uca")
-        ((10.0, 10, False), (1.0, 1, True), None)
+        ((10.0, 10, False, False), (1.0, 1, True, False), None)
+        >>> parse_ei_arm("ei_w100_k10_ta")
+        (100.0, 10, False, True)
     """
     match = _EI_ARM.fullmatch(arm)
     if match is None:
         return None
     w, k = match["w"], match["k"]
     weight = DEFAULT_COST_WEIGHT if w is None else float(w)
-    return weight, 1 if k is None else int(k), match["dt"] is not None
+    return weight, 1 if k is None else int(k), match["drift"] == "_dt", match["drift"] == "_ta"
 
 
 def is_ei_arm(arm: str) -> bool:
@@ -138,7 +145,7 @@ def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
     if arm == "uca":
         return dataclasses.replace(base, method="uca", fixed_shares=())
     if is_ei_arm(arm):
-        weight, period, detrend = parse_ei_arm(arm)
+        weight, period, detrend, time_aware = parse_ei_arm(arm)
         return dataclasses.replace(
             base,
             method="safe_happo",
@@ -146,6 +153,7 @@ def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
             cost_weight=weight,
             allocation_period=period,
             allocator_detrend=detrend,
+            allocator_time_aware=time_aware,
         )
     return dataclasses.replace(
         base, method="safe_happo", fixed_shares=(share, round(1.0 - share, 12))
@@ -175,7 +183,12 @@ def arm_of(config: TrainConfig) -> str:
         return config.method
     share = arm_share(config)
     if share is None:
-        return ei_arm_name(config.cost_weight, config.allocation_period, config.allocator_detrend)
+        return ei_arm_name(
+            config.cost_weight,
+            config.allocation_period,
+            config.allocator_detrend,
+            config.allocator_time_aware,
+        )
     return arm_name(share)
 
 
@@ -216,7 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SUFFIX",
         help="also train these EI arms, named by suffix: w<W2> (cost weight), k<K> (each "
         "proposal held for K iterations), or both, e.g. w10_k10 (arm ei_w10_k10); a final _dt "
-        "(or dt alone) detrends F (--allocator-detrend), e.g. w10_k10_dt",
+        "(or dt alone) detrends F (--allocator-detrend), e.g. w10_k10_dt; a final _ta (or ta) "
+        "gives the GP time as an input (--allocator-time-aware), e.g. w100_k10_ta",
     )
     parser.add_argument("--out-dir", default="runs/split_sweep")
     parser.add_argument(
@@ -258,7 +272,7 @@ def check_args(parser: argparse.ArgumentParser, ours, rest: list[str]) -> None:
         if parsed is None or parsed[1] < 1 or not np.isfinite(parsed[0]):
             parser.error(
                 f"--ei-variants: {suffix!r} is not w<W2>, k<K>, w<W2>_k<K>, each optionally "
-                "followed by _dt, or dt (e.g. w10_k10, w10_k10_dt)"
+                "followed by _dt or _ta, or dt or ta (e.g. w10_k10, w10_k10_dt, w100_k10_ta)"
             )
     for name in ("f_last", "bootstrap_reps"):
         if getattr(ours, name) < 1:
@@ -281,10 +295,11 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
     arms = {arm_name(s): s for s in sorted(shares)}
     arms.setdefault("uca", 0.5)
     main = requested if requested is not None else TrainConfig()
+    drift = (main.allocator_detrend, main.allocator_time_aware)
     if ours.ei:
-        arms[ei_arm_name(main.cost_weight, main.allocation_period, main.allocator_detrend)] = None
+        arms[ei_arm_name(main.cost_weight, main.allocation_period, *drift)] = None
     for weight in ours.ei_cost_weights:
-        arms[ei_arm_name(weight, main.allocation_period, main.allocator_detrend)] = None
+        arms[ei_arm_name(weight, main.allocation_period, *drift)] = None
     for suffix in ours.ei_variants:
         arms[ei_arm_name(*parse_ei_arm(f"ei_{suffix}"))] = None
     if ours.table_only:
@@ -322,6 +337,7 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
             "cost_weight",
             "allocation_period",
             "allocator_detrend",
+            "allocator_time_aware",
         ),
     )
     first = {arm: configs[(arm, s)] for arm, s in reversed(list(configs))}

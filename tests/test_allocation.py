@@ -536,3 +536,49 @@ def test_held_allocator_resumes_mid_period_from_its_state_dict():
     assert a.inner_observations == b.inner_observations
     with pytest.raises(ValueError, match="period"):
         HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=3).load_state_dict(a.state_dict())
+
+
+def test_time_aware_gp_models_the_drift_over_time_not_the_shares():
+    alloc = EIAllocator(2, window=10, seed=0, time_aware=True)
+    drifting_window(alloc)
+    shares = alloc.propose()
+    assert alloc.last_reason == "gp"
+    diagnostics = alloc.diagnostics()
+    assert {"gp_lengthscale_0", "gp_lengthscale_time"} <= diagnostics.keys()
+
+    def mean_at(share: float, t: float) -> float:
+        with torch.no_grad():
+            x = torch.tensor([[share, t]], dtype=torch.float64)
+            return float(alloc.model.posterior(x).mean)
+
+    # at the next observation's time (11) the shares' own effect (+5 per unit) shows
+    assert mean_at(0.8, 11.0) > mean_at(0.2, 11.0)
+    # and the drift (+10 a round) is the time part: later is better whatever the share
+    assert mean_at(0.5, 10.0) > mean_at(0.5, 2.0) + 40
+    assert float(shares[0]) > 0.5
+    state = alloc.state_dict()
+    assert state["time_aware"] and not state["detrend"]
+    resumed = EIAllocator(2, window=10, seed=0, time_aware=True)
+    resumed.load_state_dict(state)
+    assert torch.equal(resumed.propose(), alloc.propose())
+    with pytest.raises(ValueError, match="time_aware=True"):
+        EIAllocator(2, window=10).load_state_dict(state)
+    with pytest.raises(ValueError, match="choose one"):
+        EIAllocator(2, window=10, detrend=True, time_aware=True)
+    with pytest.raises(ValueError, match="time_aware must be True or False"):
+        EIAllocator(2, time_aware="yes")
+    assert "time_aware=True" in repr(alloc)
+
+
+def test_time_aware_gp_on_three_agents_proposes_on_the_simplex():
+    alloc = EIAllocator(3, window=8, seed=0, min_share=0.1, time_aware=True)
+    g = torch.Generator().manual_seed(0)
+    for j in range(8):
+        shares = torch.distributions.Dirichlet(torch.ones(3)).sample() * 0.7 + 0.1
+        alloc.observe(
+            shares / shares.sum(),
+            10.0 * j + 5.0 * float(shares[0]) + float(torch.randn(1, generator=g)),
+        )
+    shares = alloc.propose()
+    assert alloc.last_reason == "gp"
+    assert float(shares.sum()) == pytest.approx(1.0) and float(shares.min()) >= 0.1 - 1e-9

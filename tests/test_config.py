@@ -539,7 +539,22 @@ CHECKS = {
     "gate_offset_range": lambda b, v: _check_gate_range("offset", (0.1, 0.2)),
     "scene_defaults": lambda b, v: _check_scene_defaults(),
     "forest_narrow_fraction": lambda b, v: _check_forest_narrow_fraction(),
+    "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
+
+
+def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFAULT sets
+    import dataclasses
+
+    from torchrl_collab.training import build_allocator
+
+    config = TrainConfig(allocator_time_aware=True, allocation_period=3)
+    with pytest.raises(ValueError, match="choose one"):
+        TrainConfig(allocator_time_aware=True, allocator_detrend=True)
+    return all(
+        build_allocator(dataclasses.replace(config, method=m), 2).inner.time_aware
+        for m in ("safe_happo", "macpo")
+    )
 
 
 def _check_forest_narrow_fraction():  # the Built runs use the corridor: build a forest run's env
@@ -612,6 +627,7 @@ def test_every_field_has_a_check():
         "forest_narrow_fraction",  # the forest only: checked on its own config
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
+        "allocator_time_aware",  # excludes allocator_detrend: checked on its own config
     }
 
 

@@ -8,6 +8,7 @@ from collections import deque
 from typing import Any
 
 import torch
+from botorch.acquisition.fixed_feature import FixedFeatureAcquisitionFunction
 from botorch.exceptions.warnings import BotorchWarning
 from botorch.optim import optimize_acqf
 from gpytorch.utils.warnings import GPInputWarning
@@ -19,6 +20,7 @@ from torchrl_collab.allocation.gp import (
     distinct_rows,
     fit_window_gp,
     gp_hyperparameters,
+    share_plus_time_kernel,
     tunable_state,
 )
 from torchrl_collab.allocation.simplex import project_to_shares, sample_shares, share_bounds
@@ -120,6 +122,16 @@ class EIAllocator(BudgetAllocator):
             (EI's incumbent is the best residual). As the policies learn, ``F`` rises or
             falls whatever the shares; without it the GP credits that drift to the shares
             tried while it happened. Needs ``window >= 3``.
+        time_aware: model the objective as a function of the shares *and* of time: the
+            GP's inputs are the shares and the observation's index ``t``, its kernel
+            :func:`~torchrl_collab.allocation.gp.share_plus_time_kernel` (``F(s, t) = g(s)
+            + h(t)``: the drift is ``h``, what the shares do is ``g``, learnt from every
+            observation in the window whatever its time), and the acquisition is taken at
+            the next observation's ``t`` (BoTorch's ``FixedFeatureAcquisitionFunction``)
+            with the incumbent the best posterior mean there over the window's shares. Where
+            ``detrend`` takes out a line, this lets the GP fit the drift's shape and its
+            size against the noise. Excludes ``detrend``; a longer ``window`` than the
+            paper's serves it, since old observations still inform ``g``.
 
     Examples:
         >>> alloc = EIAllocator(2, window=10, min_share=0.1, seed=0)
@@ -168,6 +180,7 @@ class EIAllocator(BudgetAllocator):
         jitter: float = 0.05,
         duplicate_tol: float = 1e-4,
         detrend: bool = False,
+        time_aware: bool = False,
     ) -> None:
         super().__init__(
             n_agents, min_share=min_share, reward_weight=reward_weight, cost_weight=cost_weight
@@ -188,6 +201,11 @@ class EIAllocator(BudgetAllocator):
         if detrend and self.window < 3:
             raise ValueError(f"detrend needs window >= 3 (a line through 2 points), got {window}")
         self.detrend = detrend
+        if not isinstance(time_aware, bool):
+            raise ValueError(f"time_aware must be True or False, got {time_aware!r}")
+        if time_aware and detrend:
+            raise ValueError("detrend and time_aware are two models of the drift: choose one")
+        self.time_aware = time_aware
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
             raise ValueError(f"seed must be an integer or None, got {seed!r}")
         self._generator = torch.Generator()
@@ -207,9 +225,7 @@ class EIAllocator(BudgetAllocator):
         self._window: deque[tuple[torch.Tensor, float, int]] = deque(maxlen=self.window)
         self._warm_state: dict[str, torch.Tensor] | None = None
         # last successful fit (kept through fallback rounds) / last round (reset each round)
-        self._gp_info = {f"gp_lengthscale_{i}": _NAN for i in range(self._input_dim)} | {
-            "gp_noise": _NAN
-        }
+        self._gp_info = {name: _NAN for name in self._lengthscale_names()} | {"gp_noise": _NAN}
         self._round_info = self._empty_round_info()
         #: Why the last proposal was made: "gp", "trivial" or a fallback reason.
         self.last_reason = ""
@@ -261,15 +277,23 @@ class EIAllocator(BudgetAllocator):
         if float(y.max() - y.min()) <= 1e-10 * max(1.0, float(y.abs().max())):
             return self._fallback("constant_objective", explore=True)
         best_shares = x[y.argmax()]
-        train_x = self._gp_input(x)
+        train_x, bounds, covar = self._gp_input(x), self._bounds, None
+        if self.time_aware:
+            t = torch.tensor([t for _, _, t in self._window], dtype=torch.float64)
+            t_next = float(self._observations + 1)  # the index the proposal's F will get
+            train_x = torch.cat([train_x, t.unsqueeze(-1)], -1)
+            span = torch.tensor([[float(t.min())], [t_next]], dtype=torch.float64)
+            bounds = torch.cat([bounds, span], -1)
+            covar = share_plus_time_kernel(self._input_dim)
 
         try:
             model = fit_window_gp(
                 train_x,
                 y.unsqueeze(-1),
-                bounds=self._bounds,
+                bounds=bounds,
                 warm_start=self._warm_state if self.warm_start else None,
                 maxiter=self.fit_maxiter,
+                covar_module=covar,
             )
             hyper = gp_hyperparameters(model)
             if not all(torch.isfinite(v).all() for v in hyper.values()):
@@ -281,19 +305,30 @@ class EIAllocator(BudgetAllocator):
         self._warm_state = tunable_state(model)
         self.model = model
         self._gp_info = {
-            f"gp_lengthscale_{i}": float(v) for i, v in enumerate(hyper["lengthscale"])
+            name: float(v)
+            for name, v in zip(self._lengthscale_names(), hyper["lengthscale"], strict=True)
         }
         self._gp_info["gp_noise"] = float(hyper["noise"][0])
 
         try:
+            baseline, best_f = train_x, y.max()
+            if self.time_aware:
+                # compare the shares where the proposal will be used: at t_next
+                baseline = self._model_input(x, t_next)
+                with torch.no_grad():
+                    best_f = model.posterior(baseline).mean.max()
             acq = build_acquisition(
                 self.acquisition,
                 model,
-                train_x=train_x,
-                best_f=y.max(),
+                train_x=baseline,
+                best_f=best_f,
                 mc_samples=self.mc_samples,
                 seed=round_seed,
             )
+            if self.time_aware:
+                acq = FixedFeatureAcquisitionFunction(
+                    acq, d=self._input_dim + 1, columns=[self._input_dim], values=[t_next]
+                )
             self.acquisition_function = acq
             if self.n_agents == 2:
                 found = self._argmax_on_grid(acq)
@@ -303,7 +338,8 @@ class EIAllocator(BudgetAllocator):
                 return self._fallback("flat_acquisition", around=best_shares)
             shares, value = found
             with torch.no_grad():
-                posterior = model.posterior(self._gp_input(shares.unsqueeze(0)))
+                at = t_next if self.time_aware else None
+                posterior = model.posterior(self._model_input(shares.unsqueeze(0), at))
                 mean, std = float(posterior.mean), float(posterior.variance.sqrt())
         except Exception as err:  # any numerical failure must not stop training
             self.last_error = f"{type(err).__name__}: {err}"
@@ -400,6 +436,15 @@ class EIAllocator(BudgetAllocator):
         """GP inputs of ``(k, n)`` shares: agent 0's share for 2 agents, all shares else."""
         return shares[:, :1] if self.n_agents == 2 else shares
 
+    def _model_input(self, shares: torch.Tensor, t: float | None) -> torch.Tensor:
+        """The model's inputs for ``(k, n)`` shares, at time ``t`` if the model has time."""
+        x = self._gp_input(shares)
+        return x if t is None else torch.cat([x, x.new_full((x.shape[0], 1), t)], -1)
+
+    def _lengthscale_names(self) -> list[str]:
+        names = [f"gp_lengthscale_{i}" for i in range(self._input_dim)]
+        return names + (["gp_lengthscale_time"] if self.time_aware else [])
+
     def _fallback(
         self,
         reason: str,
@@ -456,6 +501,7 @@ class EIAllocator(BudgetAllocator):
                 "round_info": dict(self._round_info),
                 "last_reason": self.last_reason,
                 "detrend": self.detrend,
+                "time_aware": self.time_aware,
             }
         )
         return state
@@ -465,6 +511,11 @@ class EIAllocator(BudgetAllocator):
             raise ValueError(
                 f"state_dict was saved with detrend={state.get('detrend', False)!r}, "
                 f"this allocator has detrend={self.detrend!r}"
+            )
+        if state.get("time_aware", False) != self.time_aware:  # absent before: False
+            raise ValueError(
+                f"state_dict was saved with time_aware={state.get('time_aware', False)!r}, "
+                f"this allocator has time_aware={self.time_aware!r}"
             )
         super().load_state_dict(state)
         shares = state["window_shares"].to(torch.float64).unbind(0)
@@ -483,10 +534,11 @@ class EIAllocator(BudgetAllocator):
         self.last_reason = state["last_reason"]
 
     def __repr__(self) -> str:
-        detrend = ", detrend=True" if self.detrend else ""
+        drift = ", detrend=True" if self.detrend else ""
+        drift += ", time_aware=True" if self.time_aware else ""
         return (
             f"EIAllocator(n_agents={self.n_agents}, window={self.window}, "
-            f"min_share={self.min_share}, acquisition={self.acquisition!r}{detrend})"
+            f"min_share={self.min_share}, acquisition={self.acquisition!r}{drift})"
         )
 
 

@@ -6,9 +6,41 @@ import torch
 from botorch.fit import fit_gpytorch_mll
 from botorch.models import SingleTaskGP
 from botorch.models.transforms import Normalize, Standardize
+from botorch.models.utils.gpytorch_modules import get_covar_module_with_dim_scaled_prior
+from gpytorch.kernels import AdditiveKernel, Kernel, ScaleKernel
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
-__all__ = ["distinct_rows", "fit_window_gp", "gp_hyperparameters", "tunable_state"]
+__all__ = [
+    "distinct_rows",
+    "fit_window_gp",
+    "gp_hyperparameters",
+    "share_plus_time_kernel",
+    "tunable_state",
+]
+
+
+def share_plus_time_kernel(share_dims: int) -> Kernel:
+    """``k((s, t), (s', t')) = a k_s(s, s') + b k_t(t, t')``: an objective that is a function
+    of the shares plus a drift over time, ``F(s, t) = g(s) + h(t)``.
+
+    Each part is BoTorch's default kernel (RBF with its dimension-scaled lengthscale prior)
+    on its own inputs, the shares ``0 .. share_dims - 1`` and the time ``share_dims``, each
+    with its own scale. The sum lets the GP pool what every observation says about ``g``
+    whatever its time, where a product kernel would only compare observations close in
+    time.
+
+    Examples:
+        >>> kernel = share_plus_time_kernel(1)
+        >>> x = torch.tensor([[0.2, 0.0], [0.2, 1.0]], dtype=torch.float64)
+        >>> k = kernel.to(torch.float64)(x).to_dense()
+        >>> bool(k[0, 1] < k[0, 0])   # the same share at another time: less correlated
+        True
+    """
+    shares = get_covar_module_with_dim_scaled_prior(
+        ard_num_dims=share_dims, active_dims=list(range(share_dims))
+    )
+    time = get_covar_module_with_dim_scaled_prior(ard_num_dims=1, active_dims=[share_dims])
+    return AdditiveKernel(ScaleKernel(shares), ScaleKernel(time))
 
 
 def fit_window_gp(
@@ -18,6 +50,7 @@ def fit_window_gp(
     bounds: torch.Tensor,
     warm_start: dict[str, torch.Tensor] | None = None,
     maxiter: int = 100,
+    covar_module: Kernel | None = None,
 ) -> SingleTaskGP:
     """Fit ``SingleTaskGP`` with Normalize(bounds) inputs and Standardize(1) outcomes.
 
@@ -31,6 +64,8 @@ def fit_window_gp(
             are a good start and L-BFGS converges in a few iterations.
         maxiter: L-BFGS-B iteration cap. BoTorch treats hitting it as success (no
             retry); the cap keeps a round bounded in time.
+        covar_module: the kernel (e.g. :func:`share_plus_time_kernel`); ``None``:
+            ``SingleTaskGP``'s default.
 
     Raises:
         Exception: whatever the fit raises after BoTorch's own retries (e.g.
@@ -48,6 +83,7 @@ def fit_window_gp(
         train_y,
         input_transform=Normalize(d=train_x.shape[-1], bounds=bounds),
         outcome_transform=Standardize(m=1),
+        covar_module=covar_module,
     )
     if warm_start is not None:
         with torch.no_grad():
@@ -65,11 +101,20 @@ def tunable_state(model: SingleTaskGP) -> dict[str, torch.Tensor]:
 
 
 def gp_hyperparameters(model: SingleTaskGP) -> dict[str, torch.Tensor]:
-    """Lengthscales (normalised input units, one per input dim) and noise (standardised units)."""
+    """Lengthscales (normalised input units, one per input dim, in the order of the inputs)
+    and noise (standardised units)."""
     return {
-        "lengthscale": model.covar_module.lengthscale.detach().reshape(-1).clone(),
+        "lengthscale": _lengthscales(model.covar_module).clone(),
         "noise": model.likelihood.noise.detach().reshape(-1).clone(),
     }
+
+
+def _lengthscales(kernel: Kernel) -> torch.Tensor:
+    if isinstance(kernel, AdditiveKernel):  # its parts cover the inputs in order
+        return torch.cat([_lengthscales(part) for part in kernel.kernels])
+    if isinstance(kernel, ScaleKernel):
+        return _lengthscales(kernel.base_kernel)
+    return kernel.lengthscale.detach().reshape(-1)
 
 
 def distinct_rows(x: torch.Tensor, *, tol: float) -> torch.Tensor:

@@ -259,7 +259,7 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
 
     The one place an allocator is built from a config: an :class:`EIAllocator`
     (``allocator_window``, ``min_share``, ``acquisition``, ``reward_weight``,
-    ``cost_weight``, ``seed``, ``allocator_detrend``; held for ``allocation_period`` iterations a proposal by a
+    ``cost_weight``, ``seed``, ``allocator_detrend``, ``allocator_time_aware``; held for ``allocation_period`` iterations a proposal by a
     :class:`HeldAllocator` when that is above 1) for ``safe_happo`` and ``macpo``, a
     :class:`UniformAllocator` for ``uca``; with ``fixed_shares`` a
     :class:`FixedAllocator` of those shares instead of the EI allocator (``min_share``
@@ -300,6 +300,7 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         cost_weight=config.cost_weight,
         seed=config.seed,
         detrend=config.allocator_detrend,
+        time_aware=config.allocator_time_aware,
     )
     if config.allocation_period > 1:
         allocator = HeldAllocator(allocator, config.allocation_period)

@@ -241,6 +241,14 @@ class TrainConfig:
             "shares tried meanwhile; off: the paper's GP on F"
         },
     )
+    allocator_time_aware: bool = field(
+        default=False,
+        metadata={
+            "help": "EI's GP takes the shares and the observation's index t as inputs, with "
+            "an additive kernel (F = g(shares) + h(t)), and proposes at the next t "
+            "(EIAllocator(time_aware=True)); excludes --allocator-detrend; off: the paper's GP"
+        },
+    )
     allocation_period: int = field(
         default=1,
         metadata={
@@ -363,6 +371,11 @@ class TrainConfig:
         for name in positive_int:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{_flag(name)} must be >= 1, got {getattr(self, name)}")
+        if self.allocator_detrend and self.allocator_time_aware:
+            raise ValueError(
+                "--allocator-detrend and --allocator-time-aware are two models of F's drift: "
+                "choose one"
+            )
         if self.allocator_detrend and self.allocator_window < 3:
             raise ValueError(
                 "--allocator-detrend fits a line over the window: --allocator-window must be "
