@@ -16,7 +16,11 @@ Both loops step the very same compiled model (``env.mj_model``) with the same
 env loop also runs TorchRL's plumbing, the paper's four terms and the episode
 metrics, and resets finished envs (``step_and_maybe_reset``). Rounds of the two
 loops are interleaved and the medians compared, so that the ratio holds on a
-shared, noisy machine. Each size runs in its own process, so the peak memory
+shared, noisy machine. The host's speed also drifts within a run (by a factor of two
+between sittings, and by a third between rounds seconds apart), so the script also
+reports the *paired* ratio, the median over rounds of ``env_i / raw_i`` for the two
+rounds run back to back: with short rounds (``--steps 20 --rounds 60``) the host's drift
+cancels within each pair. Each size runs in its own process, so the peak memory
 (max RSS) printed for it is that size's own.
 
 Usage::
@@ -24,6 +28,7 @@ Usage::
     python benchmarks/env_throughput.py                 # 1, 30, 300, 3000 envs
     python benchmarks/env_throughput.py --sizes 300 --rounds 10 --threads 2
     python benchmarks/env_throughput.py --robot go2 --sizes 300 --rounds 5
+    python benchmarks/env_throughput.py --sizes 300 --steps 20 --rounds 60   # paired, short
 
 VMAS ``joint_passage`` reference (measured on this project's 2-core machine
 with 2 threads): about 2.5k env-steps/s at 300 envs and 7.0k at 3000.
@@ -154,6 +159,8 @@ def measure(
         if legged:
             replay_rates.append(replay_round())
     raw_rate, env_rate = statistics.median(raw_rates), statistics.median(env_rates)
+    paired = [e / r for e, r in zip(env_rates, raw_rates, strict=True)]
+    paired_replay = [e / r for e, r in zip(env_rates, replay_rates, strict=False)]
     return {
         "num_envs": num_envs,
         "threads": threads,
@@ -163,9 +170,15 @@ def measure(
         "raw_steps_per_s": raw_rate,
         "env_steps_per_s": env_rate,
         "ratio": env_rate / raw_rate,
+        # the median of env_i / raw_i over rounds run back to back: the host's drift cancels
+        "raw_rates": raw_rates,
+        "env_rates": env_rates,
+        "paired_ratio": statistics.median(paired),
+        "paired_ratio_quartiles": statistics.quantiles(paired, n=4) if len(paired) > 1 else None,
         # legged: the same walking physics without the controller's and the env's Python
         "replay_steps_per_s": statistics.median(replay_rates) if replay_rates else None,
         "ratio_to_replay": env_rate / statistics.median(replay_rates) if replay_rates else None,
+        "paired_ratio_to_replay": statistics.median(paired_replay) if paired_replay else None,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -237,10 +250,10 @@ def main() -> None:
 
     print(
         f"robot={args.robot} scene={args.scene} threads={args.threads} frame_skip={results[0]['frame_skip']} "
-        f"rounds={args.rounds} (medians)"
+        f"rounds={args.rounds} (medians; paired: the median of env/raw over back-to-back rounds)"
     )
     print(
-        f"{'envs':>6} {'raw MuJoCo/s':>13} {'make_env/s':>11} {'ratio':>6} "
+        f"{'envs':>6} {'raw MuJoCo/s':>13} {'make_env/s':>11} {'ratio':>6} {'paired':>7} "
         f"{'x VMAS':>7} {'peak RSS MiB':>13}"
     )
     for r in results:
@@ -248,12 +261,13 @@ def main() -> None:
         vs = f"{r['env_steps_per_s'] / vmas:6.1f}x" if vmas else "      -"
         print(
             f"{r['num_envs']:>6} {r['raw_steps_per_s']:>13.0f} {r['env_steps_per_s']:>11.0f} "
-            f"{r['ratio']:>6.2f} {vs:>7} {r['peak_rss_mib']:>13.0f}"
+            f"{r['ratio']:>6.2f} {r['paired_ratio']:>7.2f} {vs:>7} {r['peak_rss_mib']:>13.0f}"
         )
         if r["replay_steps_per_s"]:
             print(
                 f"{'':>6} replayed walking physics {r['replay_steps_per_s']:.0f}/s, "
-                f"make_env / replay {r['ratio_to_replay']:.2f}"
+                f"make_env / replay {r['ratio_to_replay']:.2f} "
+                f"(paired {r['paired_ratio_to_replay']:.2f})"
             )
     if args.json:
         with open(args.json, "w") as f:

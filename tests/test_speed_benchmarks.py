@@ -70,3 +70,14 @@ def test_env_throughput_replay_runs_the_env_rounds_physics_again():
     bench.replay_ticks(replay, state, ticks, base.controller.decimation, 2 * base.frame_skip)
     assert len(ticks) == 35  # 70 substeps, a tick every 2
     assert np.array_equal(replay.bind("qpos"), base.batch.bind("qpos"))
+
+
+def test_env_throughput_pairs_each_env_round_with_the_raw_round_before_it(load_benchmark):
+    bench = load_benchmark("env_throughput")
+    row = bench.measure(2, 1, 3, 2, "gate")
+    raw, env = row["raw_rates"], row["env_rates"]
+    assert len(raw) == len(env) == 3 and all(r > 0 for r in raw + env)
+    paired = sorted(e / r for e, r in zip(env, raw, strict=True))
+    assert row["paired_ratio"] == paired[1]  # the median of the three back-to-back ratios
+    assert row["ratio"] == sorted(env)[1] / sorted(raw)[1]
+    assert len(row["paired_ratio_quartiles"]) == 3 and row["paired_ratio_to_replay"] is None
