@@ -3,7 +3,10 @@
 Both run on the same synthetic collector batch ([num_envs, T], env-like sizes:
 observation 30, state 35, action 3), with the same network sizes ([128, 128]),
 epochs (5) and minibatches (1). Repeats are interleaved so that both see the
-same machine load; the medians and their ratio are printed.
+same machine load, in alternating order (HAPPO first, then MAPPO first: whichever runs
+second inherits the allocator state the first left); the medians and their ratio are
+printed, and the *paired* ratio, the median over repeats of ``happo_i / mappo_i`` for the
+two runs of one repeat, which cancels the host's drift between repeats.
 
     python benchmarks/update_throughput.py               # 300 envs x 200 steps
     python benchmarks/update_throughput.py --envs 64 --steps 50 --repeats 2
@@ -16,6 +19,7 @@ tutorial writes it.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 
@@ -95,6 +99,7 @@ def main():
     parser.add_argument("--state", type=int, default=35)
     parser.add_argument("--act", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", default=None, help="also write the rates to this file")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -131,10 +136,15 @@ def main():
 
     time_happo(), time_mappo()  # warm-up
     happo_rates, mappo_rates = [], []
-    for _ in range(args.repeats):
-        happo_rates.append(time_happo())
-        mappo_rates.append(time_mappo())
+    for i in range(args.repeats):
+        if i % 2 == 0:
+            happo_rates.append(time_happo())
+            mappo_rates.append(time_mappo())
+        else:
+            mappo_rates.append(time_mappo())
+            happo_rates.append(time_happo())
     h, m = statistics.median(happo_rates), statistics.median(mappo_rates)
+    paired = statistics.median(a / b for a, b in zip(happo_rates, mappo_rates, strict=True))
 
     def runs(rates):
         return ", ".join(f"{r:.0f}" for r in rates)
@@ -148,6 +158,18 @@ def main():
     print(f"sequential HAPPO-Lagrangian : {h:10.0f} samples/s  (runs: {runs(happo_rates)})")
     print(f"TorchRL MAPPOLoss           : {m:10.0f} samples/s  (runs: {runs(mappo_rates)})")
     print(f"ratio HAPPO-L / MAPPO       : {h / m:10.2f}  (goal >= 0.90, issue 11)")
+    print(f"paired ratio (median)       : {paired:10.2f}")
+    if args.json:
+        row = {
+            "samples": n_samples,
+            "threads": args.threads,
+            "happo_rates": happo_rates,
+            "mappo_rates": mappo_rates,
+            "ratio": h / m,
+            "paired_ratio": paired,
+        }
+        with open(args.json, "w") as f:
+            json.dump(row, f, indent=1)
 
 
 if __name__ == "__main__":

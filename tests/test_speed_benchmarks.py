@@ -81,3 +81,21 @@ def test_env_throughput_pairs_each_env_round_with_the_raw_round_before_it(load_b
     assert row["paired_ratio"] == paired[1]  # the median of the three back-to-back ratios
     assert row["ratio"] == sorted(env)[1] / sorted(raw)[1]
     assert len(row["paired_ratio_quartiles"]) == 3 and row["paired_ratio_to_replay"] is None
+
+
+def test_update_throughput_pairs_the_two_runs_of_each_repeat(tmp_path, monkeypatch, load_benchmark):
+    import json
+    import statistics
+    import sys
+
+    bench = load_benchmark("update_throughput")
+    out = tmp_path / "update.json"
+    argv = ["update_throughput.py", "--envs", "4", "--steps", "8", "--repeats", "3"]
+    monkeypatch.setattr(sys, "argv", [*argv, "--json", str(out)])
+    bench.main()
+    row = json.loads(out.read_text())
+    happo, mappo = row["happo_rates"], row["mappo_rates"]
+    assert len(happo) == len(mappo) == 3 and row["samples"] == 32
+    ratios = [h / m for h, m in zip(happo, mappo, strict=True)]
+    assert row["paired_ratio"] == statistics.median(ratios)
+    assert row["ratio"] == statistics.median(happo) / statistics.median(mappo)
