@@ -205,6 +205,12 @@ def arms(cost_weight: float) -> dict[str, Callable[[int], BudgetAllocator]]:
         "ei_w100_k10_ta": lambda seed: HeldAllocator(
             EIAllocator(2, window=20, seed=seed, time_aware=True, **ei), 10
         ),
+        "ei_w100_k10_ta_w10": lambda seed: HeldAllocator(
+            EIAllocator(2, window=10, seed=seed, time_aware=True, **ei), 10
+        ),
+        "ei_w100_k10_ta_w40": lambda seed: HeldAllocator(
+            EIAllocator(2, window=40, seed=seed, time_aware=True, **ei), 10
+        ),
         "ei_w100_lag30": lambda seed: FilteredShareAllocator(
             EIAllocator(2, window=40, seed=seed, **ei), 30
         ),
@@ -216,6 +222,9 @@ def main() -> None:
     parser.add_argument("--sweep", default="docs/results/split_sweep/cart")
     parser.add_argument("--arms", nargs="+", default=None, help="default: every arm")
     parser.add_argument("--seeds", type=int, default=8, help="surrogate runs per arm")
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="seeds first-seed, first-seed + 1, ..."
+    )
     parser.add_argument("--cost-weight", type=float, default=100.0)
     parser.add_argument("--tau", type=float, default=None, help="default: the calibrated lag")
     parser.add_argument(
@@ -255,7 +264,7 @@ def main() -> None:
                 simulate(
                     available[name](seed), calib, seed=seed, cost_weight=args.cost_weight, tau=tau
                 )
-                for seed in range(args.seeds)
+                for seed in range(args.first_seed, args.first_seed + args.seeds)
             ]
         costs = [r["final_cost"] for r in runs]
         finals = [r["final_filtered_share"] for r in runs]
