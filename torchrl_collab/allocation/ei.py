@@ -130,8 +130,9 @@ class EIAllocator(BudgetAllocator):
             the next observation's ``t`` (BoTorch's ``FixedFeatureAcquisitionFunction``)
             with the incumbent the best posterior mean there over the window's shares. Where
             ``detrend`` takes out a line, this lets the GP fit the drift's shape and its
-            size against the noise. Excludes ``detrend``; a longer ``window`` than the
-            paper's serves it, since old observations still inform ``g``.
+            size against the noise. Excludes ``detrend``. The window matters: on the cart
+            team's surrogate (``benchmarks/allocation_surrogate.py``) 20 observations
+            found the split more often than 10 or 40.
 
     Examples:
         >>> alloc = EIAllocator(2, window=10, min_share=0.1, seed=0)
