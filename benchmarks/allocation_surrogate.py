@@ -33,6 +33,7 @@ Usage::
 
     python benchmarks/allocation_surrogate.py                       # every arm, 8 seeds
     python benchmarks/allocation_surrogate.py --arms uca ei_w100_k10 --seeds 4 --json out.json
+    python benchmarks/allocation_surrogate.py --horizon 2 --seeds 8 --first-seed 8   # 400 iterations, seeds 8-15
 """
 
 from __future__ import annotations
