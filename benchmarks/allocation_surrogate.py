@@ -166,31 +166,6 @@ def simulate(
     }
 
 
-class FilteredShareAllocator(BudgetAllocator):
-    """EI told the *filtered* share: it proposes as its inner allocator does, but each
-    objective is reported at ``s_bar``, the proposals filtered by a first-order lag of
-    ``tau`` iterations (the multipliers' lag), not at the share proposed with it."""
-
-    def __init__(self, inner: BudgetAllocator, tau: float) -> None:
-        super().__init__(
-            inner.n_agents,
-            min_share=inner.min_share,
-            reward_weight=inner.reward_weight,
-            cost_weight=inner.cost_weight,
-        )
-        self.inner, self.tau, self._level = inner, float(tau), None
-
-    def _propose(self) -> torch.Tensor:
-        shares = self.inner.propose().to(torch.float64)
-        self._level = (
-            shares if self._level is None else self._level + (shares - self._level) / self.tau
-        )
-        return shares
-
-    def _record(self, shares: torch.Tensor, objective: float) -> None:
-        self.inner.observe(self._level / self._level.sum(), objective)
-
-
 def arms(cost_weight: float) -> dict[str, Callable[[int], BudgetAllocator]]:
     """The allocators compared, by name, each built from its seed."""
     ei = dict(min_share=0.1, cost_weight=cost_weight, grid_size=201, fit_maxiter=30)
@@ -212,9 +187,22 @@ def arms(cost_weight: float) -> dict[str, Callable[[int], BudgetAllocator]]:
         "ei_w100_k10_ta_w40": lambda seed: HeldAllocator(
             EIAllocator(2, window=40, seed=seed, time_aware=True, **ei), 10
         ),
-        "ei_w100_lag30": lambda seed: FilteredShareAllocator(
-            EIAllocator(2, window=40, seed=seed, **ei), 30
+        # told the shares filtered by the multipliers' lag (HeldAllocator(lag=tau)), not
+        # the shares proposed
+        "ei_w100_lag30": lambda seed: HeldAllocator(
+            EIAllocator(2, window=40, seed=seed, **ei), 1, lag=30.0
         ),
+        "ei_w100_k10_lag45": lambda seed: HeldAllocator(
+            EIAllocator(2, window=10, seed=seed, **ei), 10, lag=45.0
+        ),
+        **{
+            f"ei_w100_k10_lag{lag}_ta": (
+                lambda seed, lag=lag: HeldAllocator(
+                    EIAllocator(2, window=20, seed=seed, time_aware=True, **ei), 10, lag=lag
+                )
+            )
+            for lag in (30, 45, 60, 90)
+        },
     }
 
 

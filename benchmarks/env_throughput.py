@@ -97,6 +97,10 @@ def measure(
     low, high = -base.team.robot.command_bounds, base.team.robot.command_bounds
     low, high = np.tile(low, base.n_agents), np.tile(high, base.n_agents)
     spec = env.full_action_spec["agents", "action"]
+    # Both loops draw their random commands the same way, one uniform draw over the bounds
+    # per step (spec.rand() would add TorchRL's spec machinery, which no policy runs, to
+    # the env's side only).
+    action_low, action_high = spec.space.low, spec.space.high
 
     legged = robot != "planar"
     if legged:
@@ -144,7 +148,8 @@ def measure(
             state = base.batch.state.copy()
         start = time.perf_counter()
         for _ in range(steps):
-            td.set(("agents", "action"), spec.rand())
+            action = torch.rand(action_low.shape).mul_(action_high - action_low).add_(action_low)
+            td.set(("agents", "action"), action)
             _, td = env.step_and_maybe_reset(td)
         rate = steps * num_envs / (time.perf_counter() - start)
         if legged:

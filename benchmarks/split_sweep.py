@@ -46,6 +46,7 @@ import dataclasses
 import json
 import re
 import sys
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -94,46 +95,70 @@ DEFAULT_COST_WEIGHT = TrainConfig().cost_weight
 
 
 _EI_ARM = re.compile(
-    r"ei(?:_w(?P<w>[0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?))?(?:_k(?P<k>[0-9]+))?(?P<drift>_dt|_ta)?"
+    r"ei(?:_w(?P<w>[0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?))?(?:_k(?P<k>[0-9]+))?"
+    r"(?:_lag(?P<lag>[0-9]*\.?[0-9]+))?(?P<drift>_dt|_ta)?"
 )
 
 
+class EIArm(typing.NamedTuple):
+    """What an EI arm's name says: the objective's cost weight, the hold, the lag the
+    allocator is told (``--allocator-lag``) and its model of F's drift."""
+
+    cost_weight: float = DEFAULT_COST_WEIGHT
+    period: int = 1
+    detrend: bool = False
+    time_aware: bool = False
+    lag: float = 1.0
+
+
 def ei_arm_name(
-    cost_weight: float, period: int = 1, detrend: bool = False, time_aware: bool = False
+    cost_weight: float,
+    period: int = 1,
+    detrend: bool = False,
+    time_aware: bool = False,
+    lag: float = 1.0,
 ) -> str:
     """The EI arm whose objective weighs the cost by ``cost_weight``, that holds each
-    proposal for ``period`` iterations and models F's drift over training: net of a line
-    (``detrend``, suffix ``_dt``, ``--allocator-detrend``) or with time as a GP input
-    (``time_aware``, suffix ``_ta``, ``--allocator-time-aware``); the defaults leave their
-    part of the name out.
+    proposal for ``period`` iterations (suffix ``_k``), is told the shares filtered by a
+    lag of ``lag`` iterations (suffix ``_lag``, ``--allocator-lag``) and models F's drift
+    over training: net of a line (``detrend``, suffix ``_dt``, ``--allocator-detrend``) or
+    with time as a GP input (``time_aware``, suffix ``_ta``, ``--allocator-time-aware``);
+    the defaults leave their part of the name out.
 
     Examples:
         >>> ei_arm_name(1.0), ei_arm_name(10.0), ei_arm_name(2.5, 10), ei_arm_name(1.0, 5)
         ('ei', 'ei_w10', 'ei_w2.5_k10', 'ei_k5')
         >>> ei_arm_name(10.0, 10, detrend=True), ei_arm_name(100.0, 10, time_aware=True)
         ('ei_w10_k10_dt', 'ei_w100_k10_ta')
+        >>> ei_arm_name(100.0, 10, time_aware=True, lag=45.0)
+        'ei_w100_k10_lag45_ta'
     """
     name = "ei" if cost_weight == DEFAULT_COST_WEIGHT else f"ei_w{cost_weight:g}"
     name = name if period == 1 else f"{name}_k{period}"
+    name = name if lag == 1.0 else f"{name}_lag{lag:g}"
     return f"{name}_dt" if detrend else f"{name}_ta" if time_aware else name
 
 
-def parse_ei_arm(arm: str) -> tuple[float, int, bool, bool] | None:
-    """``(cost_weight, period, detrend, time_aware)`` of an EI arm's name, ``None`` for any
-    other name.
+def parse_ei_arm(arm: str) -> EIArm | None:
+    """The :class:`EIArm` of an EI arm's name, ``None`` for any other name.
 
     Examples:
-        >>> parse_ei_arm("ei_w10_k10"), parse_ei_arm("ei_dt"), parse_ei_arm("uca")
-        ((10.0, 10, False, False), (1.0, 1, True, False), None)
-        >>> parse_ei_arm("ei_w100_k10_ta")
-        (100.0, 10, False, True)
+        >>> tuple(parse_ei_arm("ei_w10_k10")), parse_ei_arm("uca")
+        ((10.0, 10, False, False, 1.0), None)
+        >>> parse_ei_arm("ei_w100_k10_lag45_ta")
+        EIArm(cost_weight=100.0, period=10, detrend=False, time_aware=True, lag=45.0)
     """
     match = _EI_ARM.fullmatch(arm)
     if match is None:
         return None
-    w, k = match["w"], match["k"]
-    weight = DEFAULT_COST_WEIGHT if w is None else float(w)
-    return weight, 1 if k is None else int(k), match["drift"] == "_dt", match["drift"] == "_ta"
+    w, k, lag = match["w"], match["k"], match["lag"]
+    return EIArm(
+        cost_weight=DEFAULT_COST_WEIGHT if w is None else float(w),
+        period=1 if k is None else int(k),
+        detrend=match["drift"] == "_dt",
+        time_aware=match["drift"] == "_ta",
+        lag=1.0 if lag is None else float(lag),
+    )
 
 
 def is_ei_arm(arm: str) -> bool:
@@ -145,15 +170,16 @@ def arm_config(base: TrainConfig, arm: str, share: float | None) -> TrainConfig:
     if arm == "uca":
         return dataclasses.replace(base, method="uca", fixed_shares=())
     if is_ei_arm(arm):
-        weight, period, detrend, time_aware = parse_ei_arm(arm)
+        ei = parse_ei_arm(arm)
         return dataclasses.replace(
             base,
             method="safe_happo",
             fixed_shares=(),
-            cost_weight=weight,
-            allocation_period=period,
-            allocator_detrend=detrend,
-            allocator_time_aware=time_aware,
+            cost_weight=ei.cost_weight,
+            allocation_period=ei.period,
+            allocator_detrend=ei.detrend,
+            allocator_time_aware=ei.time_aware,
+            allocator_lag=ei.lag,
         )
     return dataclasses.replace(
         base, method="safe_happo", fixed_shares=(share, round(1.0 - share, 12))
@@ -188,6 +214,7 @@ def arm_of(config: TrainConfig) -> str:
             config.allocation_period,
             config.allocator_detrend,
             config.allocator_time_aware,
+            config.allocator_lag,
         )
     return arm_name(share)
 
@@ -295,7 +322,7 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
     arms = {arm_name(s): s for s in sorted(shares)}
     arms.setdefault("uca", 0.5)
     main = requested if requested is not None else TrainConfig()
-    drift = (main.allocator_detrend, main.allocator_time_aware)
+    drift = (main.allocator_detrend, main.allocator_time_aware, main.allocator_lag)
     if ours.ei:
         arms[ei_arm_name(main.cost_weight, main.allocation_period, *drift)] = None
     for weight in ours.ei_cost_weights:
@@ -338,6 +365,7 @@ def collect(ours, rest: list[str], out_dir: Path) -> tuple[dict, dict, dict]:
             "allocation_period",
             "allocator_detrend",
             "allocator_time_aware",
+            "allocator_lag",
         ),
     )
     first = {arm: configs[(arm, s)] for arm, s in reversed(list(configs))}

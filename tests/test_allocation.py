@@ -538,6 +538,78 @@ def test_held_allocator_resumes_mid_period_from_its_state_dict():
         HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=3).load_state_dict(a.state_dict())
 
 
+def test_held_allocator_with_a_lag_reports_the_filtered_shares():
+    from torchrl_collab.allocation import HeldAllocator
+
+    class Recorder(FixedAllocator):  # proposes 0.9 then 0.1, and keeps what it is told
+        def __init__(self):
+            super().__init__([0.9, 0.1])
+            self.told, self._next = [], [[0.9, 0.1], [0.1, 0.9], [0.1, 0.9]]
+
+        def _propose(self):
+            return torch.tensor(self._next.pop(0), dtype=torch.float64)
+
+        def _record(self, shares, objective):
+            self.told.append((shares.tolist(), objective))
+
+    tau, inner = 4.0, Recorder()
+    held = HeldAllocator(inner, period=2, lag=tau)
+    for it in range(4):
+        held.observe(held.propose(), float(it))
+    held.propose()
+    # s_bar by hand from the uniform split: 0.5 -> 0.6 -> 0.675 (0.9 held),
+    # then -> 0.53125 -> 0.4234375 (0.1 held)
+    levels = [0.5]
+    for target in (0.9, 0.9, 0.1, 0.1):
+        levels.append(levels[-1] + (target - levels[-1]) / tau)
+    expected = [((levels[1] + levels[2]) / 2, 0.5), ((levels[3] + levels[4]) / 2, 2.5)]
+    assert [s[0] for s, _ in inner.told] == pytest.approx([e[0] for e in expected])
+    assert [f for _, f in inner.told] == pytest.approx([e[1] for e in expected])
+    assert all(sum(s) == pytest.approx(1.0) for s, _ in inner.told)
+    assert inner.told[0][0][0] < 0.9  # not the shares proposed: the team lags behind them
+    # lag = 1 is the plain hold: the inner allocator is told the shares it proposed
+    plain_inner = Recorder()
+    plain = HeldAllocator(plain_inner, period=2, lag=1.0)
+    for it in range(4):
+        plain.observe(plain.propose(), float(it))
+    plain.propose()
+    assert [s[0] for s, _ in plain_inner.told] == pytest.approx([0.9, 0.1])
+    assert "lag=4" in repr(held) and "lag" not in repr(plain)
+
+
+@pytest.mark.parametrize("bad", [0.5, 0, -1.0, float("nan"), float("inf"), True, "2"])
+def test_held_allocator_rejects_a_bad_lag(bad):
+    from torchrl_collab.allocation import HeldAllocator
+
+    with pytest.raises(ValueError, match=r"lag must be a finite number >= 1 \(iterations\)"):
+        HeldAllocator(FixedAllocator([0.3, 0.7]), period=2, lag=bad)
+
+
+def test_held_allocator_with_a_lag_resumes_its_filtered_shares():
+    from torchrl_collab.allocation import HeldAllocator
+
+    def make(lag=3.0):
+        return HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=2, lag=lag)
+
+    a, b = make(), make()
+    for it in range(5):
+        a.observe(a.propose(), float(it % 3))
+    b.load_state_dict(a.state_dict())
+    for it in range(5, 11):
+        sa, sb = a.propose(), b.propose()
+        assert torch.equal(sa, sb)
+        a.observe(sa, float(it % 3))
+        b.observe(sb, float(it % 3))
+    assert all(torch.equal(x, y) for x, y in zip(a.inner_shares, b.inner_shares, strict=True))
+    with pytest.raises(ValueError, match="lag"):
+        make(lag=2.0).load_state_dict(a.state_dict())
+    # a state saved before the lag existed loads as the plain hold
+    old = make(lag=1.0).state_dict()
+    for key in ("lag", "level", "level_sum", "inner_shares"):
+        old.pop(key)
+    make(lag=1.0).load_state_dict(old)
+
+
 def test_time_aware_gp_models_the_drift_over_time_not_the_shares():
     alloc = EIAllocator(2, window=10, seed=0, time_aware=True)
     drifting_window(alloc)

@@ -98,6 +98,7 @@ NON_DEFAULT = dict(
     cost_limit=2.5,
     allocator_window=4,
     allocation_period=3,
+    allocator_lag=7.5,
     allocator_detrend=True,
     acquisition="ei",
     min_share=0.2,
@@ -416,6 +417,9 @@ CHECKS = {
     "allocation_period": lambda b, v: (
         b("safe_happo").allocator.period == v and b("macpo").allocator.period == v
     ),
+    "allocator_lag": lambda b, v: (
+        b("safe_happo").allocator.lag == v and b("macpo").allocator.lag == v
+    ),
     "acquisition": lambda b, v: b("macpo").allocator.inner.acquisition == v,
     "min_share": lambda b, v: b("safe_happo").allocator.min_share == v,
     "reward_weight": lambda b, v: (
@@ -541,6 +545,12 @@ CHECKS = {
     "forest_narrow_fraction": lambda b, v: _check_forest_narrow_fraction(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
+
+
+@pytest.mark.parametrize("lag", [0.5, float("nan"), float("inf")])
+def test_allocator_lag_rejects_what_is_no_lag(lag):
+    with pytest.raises(ValueError, match=r"--allocator-lag must be a finite number >= 1"):
+        TrainConfig(allocator_lag=lag)
 
 
 def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFAULT sets

@@ -51,13 +51,18 @@ def test_arms_and_their_configs(sweep):
     assert (variant.method, variant.cost_weight, variant.allocation_period) == ("safe_happo", 10, 5)
     assert sweep.arm_of(variant) == "ei_w10_k5" and sweep.is_ei_arm("ei_k5")
     assert not sweep.is_ei_arm("eik5")
-    assert sweep.parse_ei_arm("ei_w1e-05") == (1e-05, 1, False, False)
+    assert sweep.parse_ei_arm("ei_w1e-05") == (1e-05, 1, False, False, 1.0)
     detrended = sweep.arm_config(base, "ei_w10_k10_dt", None)
     assert detrended.allocator_detrend and detrended.allocation_period == 10
     assert sweep.arm_of(detrended) == "ei_w10_k10_dt" and not sweep.is_ei_arm("ei_dt_k10")
     timed = sweep.arm_config(base, "ei_w100_k10_ta", None)
     assert timed.allocator_time_aware and not timed.allocator_detrend
     assert sweep.arm_of(timed) == "ei_w100_k10_ta" and not sweep.is_ei_arm("ei_dt_ta")
+    lagged = sweep.arm_config(base, "ei_w100_k10_lag45_ta", None)
+    assert lagged.allocator_lag == 45.0 and lagged.allocator_time_aware
+    assert lagged.allocation_period == 10 and sweep.arm_of(lagged) == "ei_w100_k10_lag45_ta"
+    assert sweep.arm_of(sweep.arm_config(base, "ei_lag2.5", None)) == "ei_lag2.5"
+    assert not sweep.is_ei_arm("ei_ta_lag45") and not sweep.is_ei_arm("ei_lag")
 
 
 @pytest.mark.parametrize(

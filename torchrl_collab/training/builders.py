@@ -259,8 +259,9 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
 
     The one place an allocator is built from a config: an :class:`EIAllocator`
     (``allocator_window``, ``min_share``, ``acquisition``, ``reward_weight``,
-    ``cost_weight``, ``seed``, ``allocator_detrend``, ``allocator_time_aware``; held for ``allocation_period`` iterations a proposal by a
-    :class:`HeldAllocator` when that is above 1) for ``safe_happo`` and ``macpo``, a
+    ``cost_weight``, ``seed``, ``allocator_detrend``, ``allocator_time_aware``; held for
+    ``allocation_period`` iterations and told the shares filtered by ``allocator_lag``
+    by a :class:`HeldAllocator` when either is above 1) for ``safe_happo`` and ``macpo``, a
     :class:`UniformAllocator` for ``uca``; with ``fixed_shares`` a
     :class:`FixedAllocator` of those shares instead of the EI allocator (``min_share``
     bounds EI's search, not a fixed split).
@@ -270,6 +271,8 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         tensor([0.3000, 0.7000])
         >>> build_allocator(TrainConfig(allocation_period=5), 2)
         HeldAllocator(EIAllocator(n_agents=2, window=10, min_share=0.1, acquisition='log_ei'), period=5)
+        >>> build_allocator(TrainConfig(allocation_period=10, allocator_lag=45), 2).lag
+        45.0
         >>> build_allocator(TrainConfig(fixed_shares=(0.3, 0.7)), 3)
         Traceback (most recent call last):
         ...
@@ -302,8 +305,8 @@ def build_allocator(config: TrainConfig, n_agents: int) -> BudgetAllocator | Non
         detrend=config.allocator_detrend,
         time_aware=config.allocator_time_aware,
     )
-    if config.allocation_period > 1:
-        allocator = HeldAllocator(allocator, config.allocation_period)
+    if config.allocation_period > 1 or config.allocator_lag > 1:
+        allocator = HeldAllocator(allocator, config.allocation_period, lag=config.allocator_lag)
     return allocator
 
 

@@ -249,6 +249,15 @@ class TrainConfig:
             "(EIAllocator(time_aware=True)); excludes --allocator-detrend; off: the paper's GP"
         },
     )
+    allocator_lag: float = field(
+        default=1.0,
+        metadata={
+            "help": "tau, in iterations: EI is told each held block's mean F at the shares "
+            "filtered by a first-order lag of tau iterations, s_bar += (s - s_bar) / tau, "
+            "the split the multipliers have reached (HeldAllocator(lag=tau)); 1: at the "
+            "shares proposed, the paper's loop"
+        },
+    )
     allocation_period: int = field(
         default=1,
         metadata={
@@ -371,6 +380,11 @@ class TrainConfig:
         for name in positive_int:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{_flag(name)} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.allocator_lag) and self.allocator_lag >= 1):
+            raise ValueError(
+                f"--allocator-lag must be a finite number >= 1 (iterations), "
+                f"got {self.allocator_lag}"
+            )
         if self.allocator_detrend and self.allocator_time_aware:
             raise ValueError(
                 "--allocator-detrend and --allocator-time-aware are two models of F's drift: "
