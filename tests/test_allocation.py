@@ -575,6 +575,8 @@ def test_held_allocator_with_a_lag_reports_the_filtered_shares():
     plain.propose()
     assert [s[0] for s, _ in plain_inner.told] == pytest.approx([0.9, 0.1])
     assert "lag=4" in repr(held) and "lag" not in repr(plain)
+    assert held.diagnostics()["filtered_share_0"] == pytest.approx(levels[-1])
+    assert "filtered_share_0" not in plain.diagnostics()
 
 
 @pytest.mark.parametrize("bad", [0.5, 0, -1.0, float("nan"), float("inf"), True, "2"])

@@ -130,6 +130,8 @@ class HeldAllocator(BudgetAllocator):
         out["held_observations"] = float(self._count)
         out["period"] = float(self.period)
         out["lag"] = self.lag
+        if self.lag != 1.0:  # the split the team has reached, s_bar
+            out.update({f"filtered_share_{i}": float(v) for i, v in enumerate(self._level)})
         return out
 
     def state_dict(self) -> dict[str, Any]:
