@@ -518,11 +518,12 @@ def test_held_allocator_skips_non_finite_objectives_and_checks_its_shares():
             HeldAllocator(FixedAllocator([0.3, 0.7]), period=bad)
 
 
-def test_held_allocator_resumes_mid_period_from_its_state_dict():
+@pytest.mark.parametrize("lag", [1.0, 3.0])
+def test_held_allocator_resumes_mid_period_from_its_state_dict(lag):
     from torchrl_collab.allocation import HeldAllocator
 
-    def make():
-        return HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=2)
+    def make(period=2, lag=lag):
+        return HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=period, lag=lag)
 
     a, b = make(), make()
     for it in range(5):  # stops in the middle of a held period
@@ -534,8 +535,17 @@ def test_held_allocator_resumes_mid_period_from_its_state_dict():
         a.observe(sa, float(it % 3))
         b.observe(sb, float(it % 3))
     assert a.inner_observations == b.inner_observations
+    # with a lag, the filtered shares the inner allocator was told
+    assert all(torch.equal(x, y) for x, y in zip(a.inner_shares, b.inner_shares, strict=True))
     with pytest.raises(ValueError, match="period"):
-        HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=3).load_state_dict(a.state_dict())
+        make(period=3).load_state_dict(a.state_dict())
+    with pytest.raises(ValueError, match="lag"):
+        make(lag=lag + 1.0).load_state_dict(a.state_dict())
+    # a state saved before the lag existed loads as the plain hold
+    old = make(lag=1.0).state_dict()
+    for key in ("lag", "level", "level_sum", "inner_shares"):
+        old.pop(key)
+    make(lag=1.0).load_state_dict(old)
 
 
 def test_held_allocator_with_a_lag_reports_the_filtered_shares():
@@ -585,31 +595,6 @@ def test_held_allocator_rejects_a_bad_lag(bad):
 
     with pytest.raises(ValueError, match=r"lag must be a finite number >= 1 \(iterations\)"):
         HeldAllocator(FixedAllocator([0.3, 0.7]), period=2, lag=bad)
-
-
-def test_held_allocator_with_a_lag_resumes_its_filtered_shares():
-    from torchrl_collab.allocation import HeldAllocator
-
-    def make(lag=3.0):
-        return HeldAllocator(EIAllocator(2, n_initial=2, seed=3), period=2, lag=lag)
-
-    a, b = make(), make()
-    for it in range(5):
-        a.observe(a.propose(), float(it % 3))
-    b.load_state_dict(a.state_dict())
-    for it in range(5, 11):
-        sa, sb = a.propose(), b.propose()
-        assert torch.equal(sa, sb)
-        a.observe(sa, float(it % 3))
-        b.observe(sb, float(it % 3))
-    assert all(torch.equal(x, y) for x, y in zip(a.inner_shares, b.inner_shares, strict=True))
-    with pytest.raises(ValueError, match="lag"):
-        make(lag=2.0).load_state_dict(a.state_dict())
-    # a state saved before the lag existed loads as the plain hold
-    old = make(lag=1.0).state_dict()
-    for key in ("lag", "level", "level_sum", "inner_shares"):
-        old.pop(key)
-    make(lag=1.0).load_state_dict(old)
 
 
 def test_time_aware_gp_models_the_drift_over_time_not_the_shares():
