@@ -619,6 +619,22 @@ def _check_fixed_shares():
     return True
 
 
+def _check_checkpoint_every_s(b, _):  # when checkpoints are written: tests/test_trainer.py
+    config = parse_config(["--checkpoint-every-s", "5"], description="", defaults=TrainConfig())
+    assert config.checkpoint_every_s == 5.0
+    with pytest.raises(ValueError, match="--checkpoint-every-s must be >= 0"):
+        TrainConfig(checkpoint_every_s=-1.0)
+    resumed = parse_config(
+        ["--resume", b("safe_happo").config.run_dir, "--checkpoint-every-s", "0"],
+        description="",
+        defaults=TrainConfig(),
+    )
+    return resumed.checkpoint_every_s == 0.0  # how a run executes: --resume may change it
+
+
+CHECKS["checkpoint_every_s"] = _check_checkpoint_every_s
+
+
 def test_every_field_has_a_check():
     import dataclasses
 
@@ -638,6 +654,7 @@ def test_every_field_has_a_check():
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
         "allocator_time_aware",  # excludes allocator_detrend: checked on its own config
+        "checkpoint_every_s",  # when the checkpoints are written: tests/test_trainer.py
     }
 
 

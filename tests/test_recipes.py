@@ -133,6 +133,8 @@ def test_kill_and_resume_loses_at_most_one_iteration(tmp_path):
         "16",
         "--epochs",
         "1",
+        "--checkpoint-every-s",
+        "0",  # after every iteration: a kill loses at most the one in flight
         "--run-dir",
         str(run),
     ]

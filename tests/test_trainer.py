@@ -159,3 +159,43 @@ def test_collection_runs_torch_on_one_thread_and_the_update_on_num_threads(tmp_p
         assert torch.get_num_threads() == 3  # restored
     finally:
         torch.set_num_threads(before)
+
+
+def _saved_iterations(trainer, monkeypatch):
+    """Record the iteration held by each checkpoint the trainer writes."""
+    saved, save = [], trainer.save_checkpoint
+
+    def counting_save():
+        saved.append(trainer._last_good["counters"]["iteration"])
+        return save()
+
+    monkeypatch.setattr(trainer, "save_checkpoint", counting_save)
+    return saved
+
+
+@pytest.mark.parametrize(("every_s", "expected"), [(0.0, [1, 2, 3, 4, 5]), (1e9, [5])])
+def test_checkpoints_every_interval_and_after_the_last_iteration(
+    tmp_path, monkeypatch, every_s, expected
+):
+    trainer, _ = _trainer(tmp_path, checkpoint_every_s=every_s)
+    saved = _saved_iterations(trainer, monkeypatch)
+    trainer.train()
+    assert saved == expected
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["state"]["counters"]["iteration"] == 5 and len(state["history"]) == 5
+
+
+def test_a_failed_run_is_checkpointed_at_its_last_good_iteration(tmp_path, monkeypatch):
+    trainer, _ = _trainer(tmp_path, checkpoint_every_s=1e9)
+    trainer.max_rollbacks = 0
+    trainer.update = PoisonOnce(trainer.update, poisoned_calls={3})
+    saved = _saved_iterations(trainer, monkeypatch)
+    with pytest.raises(TrainingDiverged):
+        trainer.train()
+    assert saved == [2]  # the poisoned third update is not what the checkpoint holds
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["state"]["counters"]["iteration"] == 2
+    assert len(state["history"]) == 2
+    assert all(
+        torch.isfinite(v).all() for v in state["state"]["update"].values() if v.is_floating_point()
+    )

@@ -7,7 +7,7 @@ directory per arm and seed, and aggregates what the runs' evaluations saved:
 .. code-block:: text
 
     OUT/<arm>_s<seed>/config.json     the run's TrainConfig, written when it starts
-                     /checkpoint.pt   after every iteration: a killed run resumes from it
+                     /checkpoint.pt   every 30 s and at the end: a killed run resumes from it
                      /summary.json    when it is done: the Table II row, its per-trial
                                       "outcomes", "eval_seed", frames, train_time_s
                      /eval.json, logs/, training_curves.png, ...
@@ -96,6 +96,7 @@ EXECUTION_FIELDS = (
     "collector_backend",
     "num_collectors",
     "ray_address",
+    "checkpoint_every_s",
     "scene_defaults",
 )
 _RUN_DIR = re.compile(r"^(?P<arm>.+)_s(?P<seed>\d+)$")

@@ -168,6 +168,13 @@ class TrainConfig:
     eval_trials: int = field(default=100, metadata={"help": "trials of the final evaluation"})
     eval_seed: int = field(default=-1, metadata={"help": "default: 10_000 + seed (unseen)"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+    checkpoint_every_s: float = field(
+        default=30.0,
+        metadata={
+            "help": "seconds between checkpoints (0: after every iteration); the last "
+            "iteration and a failed run are always checkpointed"
+        },
+    )
 
     # what the robots sense, and the scenes they train in
     range_rays: int = field(
@@ -412,6 +419,7 @@ class TrainConfig:
             "clearance_weight",
             "opposing_weight",
             "hard_start_clearance",
+            "checkpoint_every_s",
         )
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -661,7 +669,7 @@ def scene_defaults(scene: str, explicit: set[str], table: dict | None = None) ->
 #: What ``--resume`` takes from the command line over the saved config: how the run is
 #: executed, not what it computes (a batch's simulations give the same states whatever
 #: the number of MuJoCo threads; a restarted Ray cluster may listen at a new address).
-RESUME_MAY_CHANGE = frozenset({"num_threads", "ray_address"})
+RESUME_MAY_CHANGE = frozenset({"num_threads", "ray_address", "checkpoint_every_s"})
 
 
 def _explicit_fields(parser: argparse.ArgumentParser, argv: list[str] | None) -> set[str]:
@@ -679,7 +687,7 @@ def parse_config(argv: list[str] | None, *, description: str, defaults: TrainCon
     the flags not given in ``argv``; ``config.scene_defaults`` records them.
     With ``--resume RUN_DIR`` the saved ``config.json`` of that run is loaded
     instead, so the continued run uses exactly the same hyperparameters; only how it
-    runs may change (:data:`RESUME_MAY_CHANGE`: MuJoCo threads, the Ray address; the
+    runs may change (:data:`RESUME_MAY_CHANGE`: MuJoCo threads, the Ray address, the checkpoint interval; the
     progress bar is always the command line's), which leaves the results as they were.
 
     Examples:

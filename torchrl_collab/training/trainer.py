@@ -22,9 +22,11 @@ workers through TorchRL's weight sync (``collector.update_policy_weights_``) aft
 each update.
 
 Around it: the run directory with ``config.json``; TorchRL loggers (CSV by
-default); a progress bar; an atomic checkpoint after every iteration (networks,
-optimisers, multipliers, value normalisers, allocator, RNG states, counters,
-history) so ``--resume`` loses at most one iteration; a divergence guard that
+default); a progress bar; an atomic checkpoint (networks, optimisers, multipliers,
+value normalisers, allocator, RNG states, counters, history) every
+``checkpoint_every_s`` seconds, after the last iteration and when the run fails, so
+``--resume`` loses at most that long of a killed run (pickling the growing history
+every iteration cost about 2 % of the gate recipe's wall-clock); a divergence guard that
 rolls back to the last good state when an update leaves non-finite parameters
 or diagnostics, and stops after repeated failures; and, at the end, the
 evaluation (Table II row) and the figures.
@@ -163,6 +165,7 @@ class Trainer:
                 self.initialise_from(config.init_from)
             config.save(self.run_dir / "config.json")
         self._last_good = self._state()
+        self._saved_at = time.perf_counter()
         self.logger = self._make_logger()
 
     # --------------------------------------------------------------- the loop
@@ -204,6 +207,8 @@ class Trainer:
                         break
                 failed = False
             finally:
+                if failed:  # the last good state, not what the failure left in the modules
+                    self._checkpoint_quietly()
                 self.collector = None
                 try:
                     collector.shutdown()
@@ -516,6 +521,7 @@ class Trainer:
             tmp,
         )
         os.replace(tmp, path)
+        self._saved_at = time.perf_counter()
         return path
 
     def initialise_from(self, path: str | Path) -> None:
@@ -572,7 +578,16 @@ class Trainer:
     def _record(self, row: dict) -> None:
         self.history.append({k: v for k, v in row.items() if isinstance(v, (int, float))})
         self._write_log(row)
-        self.save_checkpoint()
+        due = time.perf_counter() - self._saved_at >= self.config.checkpoint_every_s
+        if due or self.frames >= self.config.total_frames:
+            self.save_checkpoint()
+
+    def _checkpoint_quietly(self) -> None:
+        """Checkpoint a failing run without hiding the error that stopped it."""
+        try:
+            self.save_checkpoint()
+        except Exception as error:  # the run's own error is the one to raise
+            warnings.warn(f"could not checkpoint the failed run: {error}", stacklevel=2)
 
     # ------------------------------------------------------------------- end
     def finish(self):
