@@ -13,7 +13,7 @@ from torchrl.objectives import ValueEstimators
 from torchrl.objectives.multiagent import MAPPOLoss
 
 from torchrl_collab.modules import _unbatched, make_critic, make_shared_actor
-from torchrl_collab.objectives._optim import guarded_step, mean_diagnostics
+from torchrl_collab.objectives._optim import adam, guarded_step, mean_diagnostics
 from torchrl_collab.objectives._utils import check_int, check_positive, check_unit_interval
 from torchrl_collab.objectives.critic import minibatch_indices
 
@@ -161,7 +161,7 @@ class MAPPOUpdate(nn.Module):
         self.num_epochs = num_epochs
         self.num_minibatches = num_minibatches
         self.max_grad_norm = max_grad_norm
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=lr, eps=1e-5)
+        self.optimizer = adam(self.loss.parameters(), lr=lr)
         self.generator = torch.Generator()
         self.generator.manual_seed(
             int(torch.randint(0, 2**62, ()).item()) if seed is None else int(seed)

@@ -12,6 +12,7 @@ from torch import nn
 from torchrl.modules import PopArtValueNorm
 
 from torchrl_collab.modules import MultiAgentPolicy, row_chunks
+from torchrl_collab.objectives._optim import adam
 from torchrl_collab.objectives._utils import (
     check_int,
     check_positive,
@@ -225,9 +226,7 @@ class SequentialUpdate(nn.Module):
         self.extra_cost_critics = estimator.extra_cost_critics
         critics = [reward_critic] + ([cost_critic] if cost_critic is not None else [])
         critics += list(self.extra_cost_critics.values())
-        self.critic_optimizers = [
-            torch.optim.Adam(c.parameters(), lr=critic_lr, eps=1e-5) for c in critics
-        ]
+        self.critic_optimizers = [adam(c.parameters(), lr=critic_lr) for c in critics]
         self.generator = torch.Generator()
         self.generator.manual_seed(
             int(torch.randint(0, 2**62, ()).item()) if seed is None else int(seed)

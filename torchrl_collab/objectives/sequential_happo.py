@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from torchrl_collab.modules import MultiAgentPolicy
-from torchrl_collab.objectives._optim import guarded_step, mean_diagnostics
+from torchrl_collab.objectives._optim import adam, guarded_step, mean_diagnostics
 from torchrl_collab.objectives._utils import check_int, check_positive
 from torchrl_collab.objectives.constraints import per_constraint
 from torchrl_collab.objectives.happo import HAPPOLoss
@@ -185,9 +185,7 @@ class SequentialHAPPOUpdate(SequentialUpdate):
         # One Adam per agent: Adam moves a parameter whose gradient is a zero
         # tensor (momentum), so a shared optimiser would move the agents that
         # are not being updated unless every gradient were reset to None.
-        self.actor_optimizers = [
-            torch.optim.Adam(a.parameters(), lr=lr, eps=1e-5) for a in policy.actors
-        ]
+        self.actor_optimizers = [adam(a.parameters(), lr=lr) for a in policy.actors]
 
     def _minibatch_counts(self):
         return {**super()._minibatch_counts(), "num_minibatches": self.num_minibatches}
