@@ -687,8 +687,9 @@ def parse_config(argv: list[str] | None, *, description: str, defaults: TrainCon
     the flags not given in ``argv``; ``config.scene_defaults`` records them.
     With ``--resume RUN_DIR`` the saved ``config.json`` of that run is loaded
     instead, so the continued run uses exactly the same hyperparameters; only how it
-    runs may change (:data:`RESUME_MAY_CHANGE`: MuJoCo threads, the Ray address, the checkpoint interval; the
-    progress bar is always the command line's), which leaves the results as they were.
+    runs may change (:data:`RESUME_MAY_CHANGE`: MuJoCo threads, the Ray address, the
+    checkpoint interval; the progress bar is always the command line's), which leaves
+    the results as they were.
 
     Examples:
         >>> cfg = parse_config(["--num-envs", "8", "--hidden", "64", "64"],
