@@ -668,7 +668,8 @@ def scene_defaults(scene: str, explicit: set[str], table: dict | None = None) ->
 
 #: What ``--resume`` takes from the command line over the saved config: how the run is
 #: executed, not what it computes (a batch's simulations give the same states whatever
-#: the number of MuJoCo threads; a restarted Ray cluster may listen at a new address).
+#: the number of MuJoCo threads; a restarted Ray cluster may listen at a new address;
+#: when checkpoints are written changes nothing that is computed).
 RESUME_MAY_CHANGE = frozenset({"num_threads", "ray_address", "checkpoint_every_s"})
 
 
