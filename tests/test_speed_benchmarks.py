@@ -68,7 +68,8 @@ def test_env_throughput_replay_runs_the_env_rounds_physics_again():
         td = env.step(td)["next"]
     replay = mujoco.batch.Batch(base.mj_model, 3, nthread=1)
     bench.replay_ticks(replay, state, ticks, base.controller.decimation, 2 * base.frame_skip)
-    assert len(ticks) == 35  # 70 substeps, a tick every 2
+    decimation = base.controller.decimation
+    assert len(ticks) == -(-70 // decimation)  # 70 substeps, a tick at every decimation-th
     assert np.array_equal(replay.bind("qpos"), base.batch.bind("qpos"))
 
 

@@ -1,6 +1,6 @@
 """``Go2GaitController``: a model-based trot that tracks body-frame ``(vx, vy, yaw rate)``.
 
-Every ``decimation`` physics substeps (100 Hz at the defaults: 2 substeps of 5 ms) the
+Every ``decimation`` physics substeps (67 Hz at the defaults: 3 substeps of 5 ms) the
 controller computes, in torch and for every leg of every robot of every env at once:
 
 1. the command the gait executes: ``(c - offset) / gain`` per axis, the inverse of the
@@ -217,7 +217,9 @@ class Go2GaitController(JointPDController):
         heading_gain: stance feet turn by ``-heading_gain * (psi_ref - psi)`` about the
             trunk centre, ``psi_ref`` integrating the commanded yaw rate.
         kp, kd: joint PD gains (MuJoCo position actuators).
-        decimation: physics substeps per tick (2 at 5 ms: 100 Hz).
+        decimation: physics substeps per tick (3 at 5 ms: 67 Hz). The trot's torch is the
+            controller's cost, once a tick: at 3 it tracks as at 2 (100 Hz; the README's
+            *Legged tracking*) for two thirds of the ticks; at 4 (50 Hz) it tracks worse.
 
     The default period equals the env's 0.175 s control step, so every command the
     high-level policy gives lasts one whole trot cycle and the cycle's sway averages
@@ -249,7 +251,7 @@ class Go2GaitController(JointPDController):
         heading_gain: float = 1.0,
         kp: float = 120.0,
         kd: float = 3.0,
-        decimation: int = 2,
+        decimation: int = 3,
     ):
         super().__init__(spec=spec, kp=kp, kd=kd, decimation=decimation)
         for name, value in (

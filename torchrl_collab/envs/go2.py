@@ -129,21 +129,33 @@ def leg_ik(foot: torch.Tensor, *, side: torch.Tensor, spec: Go2Spec = GO2) -> to
     """Joint angles ``(hip, thigh, calf)`` that put the foot centre at ``foot`` (hip frame).
 
     The inverse of :func:`leg_fk` with the knee bent backwards (``q3 < 0``):
-    ``z' = -sqrt(y^2 + z^2 - d^2)``, ``q1 = atan2(z, y) - atan2(z', d)``,
-    ``q3 = -acos((D^2 - l1^2 - l2^2) / (2 l1 l2))`` with ``D^2 = x^2 + z'^2``,
-    ``q2 = atan2(-x, -z') - atan2(l2 sin q3, l1 + l2 cos q3)``. Targets out of reach
-    are brought to the nearest reachable leg length (no NaN).
+    ``z' = -sqrt(y^2 + z^2 - d^2)``, ``q1 = atan2(z, y) - atan2(z', d)`` (wrapped to
+    ``(-pi, pi]``), ``q3 = -acos(c)`` with ``c = (D^2 - l1^2 - l2^2) / (2 l1 l2)`` and
+    ``D^2 = x^2 + z'^2``, ``q2 = atan2(-x, -z') - atan2(l2 sin q3, l1 + l2 cos q3)``. Targets
+    out of reach are brought to the nearest reachable leg length (no NaN).
+
+    It runs in the gait's inner loop for every leg of every env, so each difference of two
+    angles is one ``atan2`` of the rotated vector (``atan2(a, b) - atan2(c, e) =
+    atan2(a e - b c, b e + a c)``, exact where the difference lies in ``(-pi, pi]``, as both
+    do here: ``-z' > 0`` and ``l1 + l2 cos q3 >= 0``) and ``sin q3 = -sqrt(1 - c^2)``,
+    ``cos q3 = c``: two ``atan2`` and no ``sin`` or ``cos`` in all.
+
+    >>> q = torch.tensor([[0.2, 0.7, -1.4]], dtype=torch.float64)
+    >>> s = torch.tensor([1.0], dtype=torch.float64)
+    >>> torch.allclose(leg_ik(leg_fk(q, side=s), side=s), q)
+    True
     """
     x, y, z = foot.unbind(-1)
     l1, l2 = spec.thigh_length, spec.calf_length
     d = side * spec.thigh_offset
     zp = -torch.sqrt((y * y + z * z - d * d).clamp_min(1e-6))
-    q1 = torch.atan2(z, y) - torch.atan2(zp, d)
-    q1 = torch.atan2(torch.sin(q1), torch.cos(q1))
+    q1 = torch.atan2(z * d - y * zp, y * d + z * zp)
     reach_sq = (x * x + zp * zp).clamp((l1 - l2) ** 2 + 1e-4, (l1 + l2 - 1e-4) ** 2)
     cos_knee = ((reach_sq - l1 * l1 - l2 * l2) / (2 * l1 * l2)).clamp(-1.0, 1.0)
     q3 = -torch.acos(cos_knee)
-    q2 = torch.atan2(-x, -zp) - torch.atan2(l2 * torch.sin(q3), l1 + l2 * torch.cos(q3))
+    sin_knee = -torch.sqrt((1.0 - cos_knee * cos_knee).clamp_min(0.0))
+    c, e = l2 * sin_knee, l1 + l2 * cos_knee
+    q2 = torch.atan2(zp * c - x * e, -(zp * e + x * c))
     return torch.stack([q1, q2, q3], -1)
 
 
