@@ -1,14 +1,14 @@
 """Env-steps/s of ``make_env("gate")`` beside raw ``mujoco.batch.Batch`` on the same model.
 
-``--robot go2`` measures the legged team the same way: the env runs the trot controller
-(one torch evaluation of every leg at every inner tick, 15 ms at the trot's 67 Hz, in
-chunks of ``mujoco.batch`` steps), the raw loop steps the same model and substeps in one
-call per env step with the joint targets held (robots standing). Standing is cheaper
-physics than walking (steady contacts), so a second baseline *replays* each env round's physics: a raw batch starts
-from the state that round started from and is given, every inner tick, the joint targets
-the trot wrote then (recorded during the round), stepping ``decimation`` substeps per tick
-with no controller or env Python; ``make_env / replay`` is what the controller's and the
-env's Python (and recording every substep's sensors) cost on top of the same walking
+``--robot go2`` measures the legged team the same way: the env runs the trot controller (one
+torch evaluation of every leg at every inner tick, 15 ms at the trot's 67 Hz, in chunks of
+``mujoco.batch`` steps), the raw loop steps the same model and substeps in one call per env
+step with the joint targets held (robots standing). Standing is cheaper physics than walking
+(steady contacts), so a second baseline *replays* each env round's physics: a raw batch
+starts from the state that round started from and is given, every inner tick, the joint
+targets the trot wrote then (recorded during the round), stepping ``decimation`` substeps
+per tick with no controller or env Python; ``make_env / replay`` is what the controller's
+and the env's Python (and recording every substep's sensors) cost on top of the same walking
 physics. Envs that the round reset are not reset in the replay.
 
 Both loops step the very same compiled model (``env.mj_model``) with the same
