@@ -1,5 +1,6 @@
 """The Go2 team: model, kinematics, gait controller, falls, contacts, policy adapter."""
 
+import dataclasses
 import math
 
 import mujoco
@@ -107,6 +108,13 @@ def test_leg_ik_inverts_fk_over_the_workspace():
     # out of reach: clamped to the longest leg, never NaN
     far = leg_ik(torch.tensor([[0.0, 0.0955, -2.0]]), side=torch.tensor([1.0]))
     assert torch.isfinite(far).all() and far[0, 2] > -0.05
+
+
+def test_leg_ik_refuses_a_calf_longer_than_the_thigh():
+    # its one-atan2 thigh angle is exact only while l1 + l2 cos q3 >= 0, i.e. l1 >= l2
+    spec = dataclasses.replace(GO2, calf_length=GO2.thigh_length + 0.01)
+    with pytest.raises(ValueError, match="calf_length"):
+        leg_ik(torch.tensor([[0.0, 0.0955, -0.3]]), side=torch.tensor([1.0]), spec=spec)
 
 
 def test_leg_fk_matches_mujoco():

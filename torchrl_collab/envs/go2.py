@@ -137,16 +137,22 @@ def leg_ik(foot: torch.Tensor, *, side: torch.Tensor, spec: Go2Spec = GO2) -> to
     It runs in the gait's inner loop for every leg of every env, so each difference of two
     angles is one ``atan2`` of the rotated vector (``atan2(a, b) - atan2(c, e) =
     atan2(a e - b c, b e + a c)``, exact where the difference lies in ``(-pi, pi]``, as both
-    do here: ``-z' > 0`` and ``l1 + l2 cos q3 >= 0``) and ``sin q3 = -sqrt(1 - c^2)``,
-    ``cos q3 = c``: two ``atan2`` and no ``sin`` or ``cos`` in all.
+    do here: ``-z' > 0``, and ``l1 + l2 cos q3 >= 0`` for a thigh at least as long as the
+    calf, as on the Go2, where both are 0.213 m; a longer calf raises a ``ValueError``) and
+    ``sin q3 = -sqrt(1 - c^2)``, ``cos q3 = c``: two ``atan2`` and no ``sin`` or ``cos`` in
+    all.
 
     >>> q = torch.tensor([[0.2, 0.7, -1.4]], dtype=torch.float64)
     >>> s = torch.tensor([1.0], dtype=torch.float64)
     >>> torch.allclose(leg_ik(leg_fk(q, side=s), side=s), q)
     True
     """
-    x, y, z = foot.unbind(-1)
     l1, l2 = spec.thigh_length, spec.calf_length
+    if l2 > l1:
+        raise ValueError(
+            f"leg_ik: spec.calf_length ({l2}) must not exceed spec.thigh_length ({l1})"
+        )
+    x, y, z = foot.unbind(-1)
     d = side * spec.thigh_offset
     zp = -torch.sqrt((y * y + z * z - d * d).clamp_min(1e-6))
     q1 = torch.atan2(z * d - y * zp, y * d + z * zp)
