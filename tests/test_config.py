@@ -732,7 +732,7 @@ def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
 
 @pytest.mark.parametrize("scene", ["gate_narrow", "corridor", "forest"])
 def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
-    # the gate trains 3M frames of 25-step rollouts with a margin and hard-start replay; the
+    # the gate trains 2.4M frames of 25-step rollouts with a margin and hard-start replay; the
     # README's rows of these scenes were trained with 100-step rollouts, 8.1M frames, no
     # margin and uniform starts
     config = parse_config(["--scene", scene], description="", defaults=TrainConfig())
@@ -743,7 +743,7 @@ def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
     )
     assert config.hard_start_fraction == 0.0
     gate = parse_config([], description="", defaults=TrainConfig())
-    assert (gate.rollout_steps, gate.total_frames, gate.clearance_margin) == (25, 3_000_000, 0.1)
+    assert (gate.rollout_steps, gate.total_frames, gate.clearance_margin) == (25, 2_400_000, 0.1)
     assert gate.hard_start_fraction == 0.25
     assert gate.clearance_weight == 5.0 and gate.scene_defaults == {}
     frames = parse_config(

@@ -41,7 +41,7 @@ TEAM_NAMES = tuple(TEAMS)
 
 #: The recipe the narrow gate, the corridor and the forest were trained and measured with
 #: (README, *Beyond the gate*): 100-step rollouts, 8.1M frames, no clearance margin, uniform
-#: starts. The gate's defaults moved to 25-step rollouts, 3M frames, a margin weighed like a
+#: starts. The gate's defaults moved to 25-step rollouts, 2.4M frames, a margin weighed like a
 #: contact and a quarter of the resets replaying hard starts (README, *the time to solve*
 #: and *Hard starts*); those scenes keep the recipe their results come from until they are
 #: rerun.
@@ -80,8 +80,8 @@ class TrainConfig:
     point-step of contact in ten episodes.
 
     The defaults are the gate's fastest recipe on a 2-core CPU (README, *the time
-    to solve*): 3M frames of 25-step rollouts (more updates and multiplier steps per
-    frame), about 7 minutes. They depart from the paper in three places: each
+    to solve*): 2.4M frames of 25-step rollouts (more updates and multiplier steps per
+    frame), about 6 to 7 minutes. They depart from the paper in three places: each
     multiplier step is bounded (``lagrangian_max_step``), so a large ``alpha``
     keeps pressing on a small late violation without an early spike of lambda
     that freezes learning; training prices a clearance margin
@@ -123,7 +123,7 @@ class TrainConfig:
             "e.g. a planar run to fine-tune on --robot go2"
         },
     )
-    total_frames: int = field(default=3_000_000, metadata={"help": "env steps in all"})
+    total_frames: int = field(default=2_400_000, metadata={"help": "env steps in all"})
     num_envs: int = field(default=300, metadata={"help": "parallel envs (300 in the paper)"})
     rollout_steps: int = field(default=25, metadata={"help": "steps per env per iteration"})
     seed: int = 0
