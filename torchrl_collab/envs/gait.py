@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from torchrl_collab.envs.controllers import LowLevelController, read_only_tensor
-from torchrl_collab.envs.go2 import GO2, Go2Spec, joint_names, leg_ik
+from torchrl_collab.envs.go2 import GO2, Go2Spec, joint_names, leg_ik_xyz
 from torchrl_collab.envs.legged import TRUNK_HEIGHT, TRUNK_SENSORS, stance_pose
 
 #: Trot: the phase offset of each leg (FL, FR, RL, RR).
@@ -109,6 +109,14 @@ class JointPDController(LowLevelController):
                 for k in range(dim)
             ]
         )
+        # the sensors are added robot by robot, so the rows are one range: a view, not a gather
+        first = int(self._trunk_sensors[0])
+        contiguous = torch.equal(
+            self._trunk_sensors, torch.arange(first, first + len(self._trunk_sensors))
+        )
+        self._trunk_rows = (
+            slice(first, first + len(self._trunk_sensors)) if contiguous else self._trunk_sensors
+        )
         joints = [model.joint(j) for i in range(n_robots) for j in joint_names(f"robot{i}")]
         self._joint_q = torch.tensor([int(j.qposadr[0]) for j in joints])
         self._joint_v = torch.tensor([int(j.dofadr[0]) for j in joints])
@@ -135,7 +143,7 @@ class JointPDController(LowLevelController):
         velocity ``[B, n, 3]`` each (float32), from the trunk sensors
         (:func:`~torchrl_collab.envs.legged.add_trunk_sensors`: one physics step old)."""
         B, n = self.num_envs, self.n_robots
-        state = self._sensordata.index_select(1, self._trunk_sensors).to(torch.float32)
+        state = self._sensordata[:, self._trunk_rows].to(torch.float32)  # a slice or a gather
         quat, pos, v_body, omega = state.view(B, n, 13).split((4, 3, 3, 3), -1)
         return quat, pos[..., 2], v_body, omega
 
@@ -312,6 +320,15 @@ class Go2GaitController(JointPDController):
             [_com_offset(model, self.stance()[0]), 0.0]
         )
         self._turn = torch.stack([-self._nominal[:, 1], self._nominal[:, 0]], -1)
+        # constants of the tick: the stride box about each foothold, (-1, 1) to turn a
+        # flipped (y, x) into the perpendicular (-y, x), the hips' planar offsets, each
+        # foot's height under its hip at zero lift and sag, each leg's thigh offset d
+        self._stride_low = self._nominal - self.max_stride
+        self._stride_high = self._nominal + self.max_stride
+        self._perp_sign = torch.tensor([-1.0, 1.0])
+        self._hip_xy = self._hips[:, :2].contiguous()
+        self._foot_z = self.spec.foot_radius - self.height - self._hips[:, 2]
+        self._leg_offset = self._sides * self.spec.thigh_offset
         self._phase = torch.zeros(B, n_robots)
         self._anchor = self._nominal.expand(B, n_robots, 4, 2).clone()
         self._target = self._anchor.clone()
@@ -335,65 +352,75 @@ class Go2GaitController(JointPDController):
         self._heading_set[ids] = False
 
     def joint_targets(self) -> torch.Tensor:
+        # In place where a tensor is this tick's own, and constants folded at bind: the tick
+        # runs once per 3 substeps for the whole batch, and its cost is its tensor-op count.
         quat, height, v_body, omega = self.trunk_state()
+        dt = self.tick_dt
         # Slow loops on top of the gait: the measured velocity low-passed over a gait
         # period; an integral of its error shifts the command the gait executes
         # (cancels the trot's steady drift), and one of the height error extends the legs.
         measured = torch.cat([v_body[..., :2], omega[..., 2:]], -1)
-        smooth = min(1.0, self.tick_dt / self.period)
-        self._velocity += smooth * (measured - self._velocity)
-        self._correction = (
-            self._correction + self.integral * self.tick_dt * (self._command - self._velocity)
-        ).clamp(-self.max_correction, self.max_correction)
-        self._lift = (
-            self._lift + self.height_integral * self.tick_dt * (self.height - height)
-        ).clamp(0.0, 0.08)
+        self._velocity.lerp_(measured, min(1.0, dt / self.period))
+        bound = self.max_correction
+        self._correction.add_(self._command - self._velocity, alpha=self.integral * dt)
+        self._correction.clamp_(-bound, bound)
+        self._lift.add_(torch.rsub(height, self.height), alpha=self.height_integral * dt)
+        self._lift.clamp_(0.0, 0.08)
         # open loop this trot achieves gain * command + offset (see calibration_gain):
         # execute the command that achieves the requested one, plus the integral's residual
-        cmd = (self._command - self.calibration_offset) / self.calibration_gain + self._correction
+        cmd = (self._command - self.calibration_offset).div_(self.calibration_gain)
+        cmd.add_(self._correction)
         # Heading servo: the reference heading integrates the commanded yaw rate; stance
         # feet turn by -heading_gain * error about the trunk centre, so the trunk turns
         # towards the reference within a step (the trot's yaw wobble is corrected at
-        # once rather than averaged out by the integral above).
-        yaw = torch.atan2(
-            2 * (quat[..., 0] * quat[..., 3] + quat[..., 1] * quat[..., 2]),
-            1 - 2 * (quat[..., 2] ** 2 + quat[..., 3] ** 2),
-        )
-        self._heading = torch.where(self._heading_set, self._heading, yaw)
+        # once rather than averaged out by the integral above). The yaw is
+        # atan2(2 (w z + x y), 1 - 2 (y^2 + z^2)), both arguments halved.
+        w, qx, qy, qz = quat.unbind(-1)
+        yaw = torch.atan2((w * qz).addcmul_(qx, qy), torch.rsub((qy * qy).addcmul_(qz, qz), 0.5))
+        heading = torch.where(self._heading_set, self._heading, yaw)
         self._heading_set.fill_(True)
-        self._heading = self._heading + self._command[..., 2] * self.tick_dt
-        error = torch.remainder(self._heading - yaw + math.pi, 2 * math.pi) - math.pi
-        error = error.clamp(-0.15, 0.15)
+        heading.add_(self._command[..., 2], alpha=dt)
+        error = heading.sub_(yaw).add_(math.pi).remainder_(2 * math.pi).sub_(math.pi)
+        error.clamp_(-0.15, 0.15)
         self._heading = yaw + error
-        self._phase = (self._phase + self.tick_dt / self.period) % 1.0
-        leg_phase = (self._phase[..., None] + self._offsets) % 1.0  # [B, n, 4]
+        # phases are >= 0, where the fractional part is the remainder mod 1 (and cheaper)
+        self._phase.add_(dt / self.period).frac_()
+        leg_phase = (self._phase[..., None] + self._offsets).frac_()  # [B, n, 4]
         stance = leg_phase < self.duty
-        t_stance = self.duty * self.period
 
-        v_foot = cmd[..., None, :2] + cmd[..., None, 2:3] * self._turn  # [B, n, 4, 2]
-        v_meas = v_body[..., None, :2] + omega[..., None, 2:3] * self._turn
+        v_foot = torch.addcmul(cmd[..., None, :2], cmd[..., None, 2:3], self._turn)  # [B,n,4,2]
+        v_meas = torch.addcmul(v_body[..., None, :2], omega[..., None, 2:3], self._turn)
         # a phase change starts the new segment where the last target was
         switched = stance != self._was_stance
         self._anchor = torch.where(switched[..., None], self._target, self._anchor)
         self._was_stance = stance
 
-        s_stance = (leg_phase / self.duty)[..., None]
-        stance_xy = self._anchor - v_foot * (s_stance * t_stance)
-        turn = -self.heading_gain * error[..., None, None]  # small angle: rotate by turn
-        stance_xy = stance_xy + turn * torch.stack([-stance_xy[..., 1], stance_xy[..., 0]], -1)
-        s_swing = ((leg_phase - self.duty) / (1 - self.duty)).clamp(0, 1)[..., None]
-        touchdown = self._nominal + v_foot * (t_stance / 2) + self.feedback * (v_meas - v_foot)
-        blend = s_swing - torch.sin(2 * math.pi * s_swing) / (2 * math.pi)
-        swing_xy = self._anchor + (touchdown - self._anchor) * blend
+        # stance: p = anchor - v_foot * t, t = (leg_phase / duty) * duty * period, turned
+        # by -heading_gain * error (small angle: p + angle * (-p_y, p_x))
+        elapsed = (leg_phase * self.period)[..., None]
+        stance_xy = torch.addcmul(self._anchor, v_foot, elapsed, value=-1.0)
+        stance_xy.addcmul_(
+            stance_xy.flip(-1) * self._perp_sign,
+            error[..., None, None],
+            value=-self.heading_gain,
+        )
+        s_swing = (leg_phase - self.duty).div_(1 - self.duty).clamp_(0, 1)  # [B, n, 4]
+        touchdown = torch.add(self._nominal, v_foot, alpha=self.duty * self.period / 2)
+        touchdown.add_(v_meas.sub_(v_foot), alpha=self.feedback)
+        # s - sin(2 pi s) / (2 pi): a smooth start and stop
+        blend = torch.sin(s_swing * (2 * math.pi)).div_(-2 * math.pi).add_(s_swing)[..., None]
+        swing_xy = (touchdown - self._anchor).mul_(blend).add_(self._anchor)
         xy = torch.where(stance[..., None], stance_xy, swing_xy)
-        xy = self._nominal + (xy - self._nominal).clamp(-self.max_stride, self.max_stride)
+        xy = xy.clamp_(self._stride_low, self._stride_high)  # the stride box about each foothold
         self._target = xy
 
-        lift = torch.where(stance, 0.0, self.swing_height * torch.sin(math.pi * s_swing[..., 0]))
-        z = (lift - (self.height + self._lift[..., None] - self.spec.foot_radius))[..., None]
-        foot_trunk = torch.cat([xy, z], -1)  # trunk frame: stiff stance legs hold it level
-        foot_hip = foot_trunk - self._hips
-        q = leg_ik(foot_hip, side=self._sides, spec=self.spec)  # [B, n, 4, 3]
+        # feet sit height (plus the sag integral) under the trunk, swing feet lifted by
+        # swing_height sin(pi s): in the hip frame z = lift - height - sag + r_foot - z_hip
+        lift = torch.sin(s_swing * math.pi).mul_(self.swing_height).masked_fill_(stance, 0.0)
+        z = lift.sub_(self._lift[..., None]).add_(self._foot_z)
+        hip_xy = xy - self._hip_xy
+        x, y = hip_xy.unbind(-1)
+        q = leg_ik_xyz(x, y, z, offset=self._leg_offset, spec=self.spec)  # [B, n, 4, 3]
         return q.reshape(self.num_envs, self.n_robots, 12)
 
 

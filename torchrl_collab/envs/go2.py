@@ -147,21 +147,46 @@ def leg_ik(foot: torch.Tensor, *, side: torch.Tensor, spec: Go2Spec = GO2) -> to
     >>> torch.allclose(leg_ik(leg_fk(q, side=s), side=s), q)
     True
     """
+    x, y, z = foot.unbind(-1)
+    return leg_ik_xyz(x, y, z, offset=side * spec.thigh_offset, spec=spec)
+
+
+def leg_ik_xyz(
+    x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, *, offset: torch.Tensor, spec: Go2Spec = GO2
+) -> torch.Tensor:
+    """:func:`leg_ik` on the foot's coordinates given apart, with ``offset = side *
+    thigh_offset`` (``d``) precomputed: the gait's inner loop builds them so, and this form
+    runs its arithmetic in place, a third fewer tensor ops than written out.
+
+    >>> q = torch.tensor([[0.2, 0.7, -1.4]], dtype=torch.float64)
+    >>> s = torch.tensor([1.0], dtype=torch.float64)
+    >>> x, y, z = leg_fk(q, side=s).unbind(-1)
+    >>> torch.allclose(leg_ik_xyz(x, y, z, offset=s * GO2.thigh_offset), q)
+    True
+    """
     l1, l2 = spec.thigh_length, spec.calf_length
     if l2 > l1:
         raise ValueError(
             f"leg_ik: spec.calf_length ({l2}) must not exceed spec.thigh_length ({l1})"
         )
-    x, y, z = foot.unbind(-1)
-    d = side * spec.thigh_offset
-    zp = -torch.sqrt((y * y + z * z - d * d).clamp_min(1e-6))
-    q1 = torch.atan2(z * d - y * zp, y * d + z * zp)
-    reach_sq = (x * x + zp * zp).clamp((l1 - l2) ** 2 + 1e-4, (l1 + l2 - 1e-4) ** 2)
-    cos_knee = ((reach_sq - l1 * l1 - l2 * l2) / (2 * l1 * l2)).clamp(-1.0, 1.0)
-    q3 = -torch.acos(cos_knee)
-    sin_knee = -torch.sqrt((1.0 - cos_knee * cos_knee).clamp_min(0.0))
-    c, e = l2 * sin_knee, l1 + l2 * cos_knee
-    q2 = torch.atan2(zp * c - x * e, -(zp * e + x * c))
+    d = offset
+    # z' = -sqrt(y^2 + z^2 - d^2)
+    zp = (y * y).addcmul_(z, z).sub_(d * d).clamp_min_(1e-6).sqrt_().neg_()
+    q1 = torch.atan2((z * d).sub_(y * zp), (y * d).addcmul_(z, zp))
+    # c = (D^2 - l1^2 - l2^2) / (2 l1 l2), D^2 = x^2 + z'^2 clamped to the reachable lengths
+    cos_knee = (
+        (x * x)
+        .addcmul_(zp, zp)
+        .clamp_((l1 - l2) ** 2 + 1e-4, (l1 + l2 - 1e-4) ** 2)
+        .sub_(l1 * l1 + l2 * l2)
+        .div_(2 * l1 * l2)
+        .clamp_(-1.0, 1.0)
+    )
+    q3 = torch.acos(cos_knee).neg_()
+    # c = l2 sin q3 = -l2 sqrt(1 - cos^2), e = l1 + l2 cos q3
+    c = torch.rsub(cos_knee * cos_knee, 1.0).clamp_min_(0.0).sqrt_().mul_(-l2)
+    e = cos_knee.mul_(l2).add_(l1)
+    q2 = torch.atan2((zp * c).sub_(x * e), (zp * e).addcmul_(x, c).neg_())
     return torch.stack([q1, q2, q3], -1)
 
 
