@@ -219,7 +219,79 @@ class JointPassage(joint_passage.Scenario):
     - the rod and a box: the least segment-to-side distance ``- LINE_MIN_DIST <= 0.005``.
 
     ``tests/test_examples.py`` checks the count against VMAS's own pair-by-pair reward.
+
+    Training starts on the passage (not in VMAS): with ``near_gap_fraction=f`` (a scenario
+    keyword, 0 by default) a share ``f`` of the resets puts the team somewhere along the
+    straight path through the gap, the rod upright within +-0.1 rad (either agent on top)
+    and its centre within +-0.02 m of the gap's axis: the upper agent from
+    ``near_gap_depth`` below the wall up to where the lower one is just short of passing
+    (inside the gap); the rest start as VMAS draws them. A reverse curriculum: the team
+    practises the passage itself, which uniform starts (0.3 to 1.2 m away) almost never
+    reach. VMAS's position and rotation shaping are re-based at the new start, so an
+    episode's shaped reward still sums the progress made in it.
     """
+
+    def make_world(self, batch_dim: int, device, **kwargs):
+        self.near_gap_fraction = float(kwargs.pop("near_gap_fraction", 0.0))
+        self.near_gap_depth = float(kwargs.pop("near_gap_depth", 0.3))
+        if not 0.0 <= self.near_gap_fraction <= 1.0:
+            raise ValueError(f"near_gap_fraction must be in [0, 1], got {self.near_gap_fraction}")
+        if not self.near_gap_depth >= 0.0:
+            raise ValueError(f"near_gap_depth must be >= 0, got {self.near_gap_depth}")
+        return super().make_world(batch_dim, device, **kwargs)
+
+    def reset_world_at(self, env_index: int | None = None):
+        super().reset_world_at(env_index)
+        if self.near_gap_fraction == 0.0:
+            return
+        B, device = self.world.batch_dim, self.world.device
+        chosen = torch.rand(B, device=device) < self.near_gap_fraction
+        if env_index is not None:  # only that env is being reset
+            chosen &= torch.arange(B, device=device) == env_index
+        if chosen.any():
+            self._start_near_gap(chosen)
+
+    def _start_near_gap(self, chosen: torch.Tensor) -> None:
+        """Move the teams of envs ``chosen`` ``[B]`` below the gap, and re-base the shaping."""
+        B, device = self.world.batch_dim, self.world.device
+        half = self.joint_length / 2
+        flip = torch.where(torch.rand(B, 1, device=device) < 0.5, torch.pi, 0.0)
+        angle = torch.pi / 2 + flip + 0.1 * (2 * torch.rand(B, 1, device=device) - 1)
+        u = torch.cat([angle.cos(), angle.sin()], -1)  # from agent 0 to agent 1
+        rise = half * u[:, 1:].abs()  # the upper agent's height over the rod's centre
+        gap = self.non_collide_passages[0].state.pos  # [B, 2], the gap's centre
+        # the upper agent's y: from near_gap_depth below the wall (its lower face at
+        # -passage_width / 2, an agent's diameter of clearance) to where the lower agent is
+        # still 0.05 m short of passing (passed: both agents above passage_width / 2)
+        low = -(self.passage_width / 2 + 2 * self.agent_radius + self.near_gap_depth)
+        high = self.passage_width / 2 - 0.05 + 2 * rise
+        top = low + (high - low) * torch.rand(B, 1, device=device)
+        centre = gap + torch.cat([0.02 * (2 * torch.rand(B, 1, device=device) - 1), top - rise], -1)
+        keep = ~chosen[:, None]
+        a, b = self.world.agents
+        a.set_pos(torch.where(keep, a.state.pos, centre - half * u), batch_index=None)
+        b.set_pos(torch.where(keep, b.state.pos, centre + half * u), batch_index=None)
+        if self.asym_package:  # the package rides mass_position of the way towards agent 1
+            mass = centre + self.mass_position * half * u
+            self.mass.set_pos(torch.where(keep, self.mass.state.pos, mass), batch_index=None)
+        rod = self.joint.landmark.state
+        passages = [p for p in self.passages if not p.collide]
+        to_gap = torch.stack(
+            [torch.linalg.vector_norm(rod.pos - p.state.pos, dim=1) for p in passages], 1
+        ).amin(1)
+        to_goal = torch.linalg.vector_norm(rod.pos - self.goal.state.pos, dim=1)
+        pos_k, rot_k = self.pos_shaping_factor, self.rot_shaping_factor
+        upright = joint_passage.get_line_angle_dist_0_180(rod.rot, self.middle_angle) * rot_k
+        aligned = joint_passage.get_line_angle_dist_0_180(rod.rot, self.goal.state.rot) * rot_k
+        for name, value in (
+            ("pos_shaping_pre", to_gap * pos_k),
+            ("pos_shaping_post", to_goal * pos_k),
+            ("rot_shaping_pre", upright),
+            ("rot_shaping_post", aligned),
+        ):
+            old = getattr(self.joint, name)  # VMAS's shapes ([B] or [B, 1]) are kept
+            mask = chosen.view(-1, *[1] * (old.ndim - 1))
+            setattr(self.joint, name, torch.where(mask, value.reshape(old.shape), old))
 
     def reward(self, agent):
         if agent is not self.world.agents[0]:
@@ -363,6 +435,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--n-passages", type=int, default=1, help="adjacent gaps of 0.148 m in the wall"
     )
+    parser.add_argument(
+        "--near-gap-fraction",
+        type=float,
+        default=0.0,
+        help="training only: share of the resets that start the team just below the gap "
+        "(JointPassage; the evaluation's starts stay VMAS's)",
+    )
     # the multiplier: the recipes' alpha and cap (TrainConfig's), a wider step bound for a
     # run of 15 iterations (see the module docstring)
     parser.add_argument("--lagrangian-lr", type=float, default=3.0, help="alpha")
@@ -437,7 +516,11 @@ def main(argv=None):
 
     scenario = dict(observe_joint_angle=args.observe_joint_angle, n_passages=args.n_passages)
     env = make_vmas_env(
-        num_envs=config.num_envs, max_steps=args.max_steps, seed=config.seed, **scenario
+        num_envs=config.num_envs,
+        max_steps=args.max_steps,
+        seed=config.seed,
+        near_gap_fraction=args.near_gap_fraction,
+        **scenario,
     )
     group = next(iter(env.base_env.group_map))
     # The library's modules, on VMAS's group: one actor per agent, critics on "state".

@@ -160,6 +160,43 @@ def test_joint_passage_counts_the_contacts_vmas_counts(load_example):
     torch.testing.assert_close(rewards[1], rewards[0], rtol=0, atol=0)  # shaping untouched
 
 
+def test_joint_passage_starts_on_the_passage(load_example):
+    vmas = pytest.importorskip("vmas", reason="the VMAS example needs `pip install vmas`")
+    other = load_example("other_env")
+    n = 256
+    scenario = other.JointPassage()
+    vmas.make_env(scenario, num_envs=n, seed=0, near_gap_fraction=1.0, near_gap_depth=0.2)
+    a, b = (agent.state.pos for agent in scenario.world.agents)
+    gap = scenario.non_collide_passages[0].state.pos
+    rod = scenario.joint.landmark.state
+    half = scenario.joint_length / 2
+    # the rod upright within 0.1 rad, its centre on the gap's axis within 0.02 m
+    upright = (b - a)[:, 1].abs() / (2 * half)
+    assert bool((upright >= math.cos(0.1) - 1e-5).all())
+    assert bool(((rod.pos[:, 0] - gap[:, 0]).abs() <= 0.02 + 1e-6).all())
+    top = torch.maximum(a[:, 1], b[:, 1])
+    low = -(scenario.passage_width / 2 + 2 * scenario.agent_radius + 0.2)
+    assert bool((top >= low - 1e-5).all())
+    # never passed yet (both agents above passage_width / 2), and some starts inside the gap
+    bottom = torch.minimum(a[:, 1], b[:, 1])
+    assert bool((bottom <= scenario.passage_width / 2 - 0.05 + 1e-5).all())
+    assert bool((top > -scenario.passage_width / 2).any())
+    # the package rides 0.75 of the half-length towards agent 1
+    mass = (a + b) / 2 + scenario.mass_position * (b - a) / 2
+    torch.testing.assert_close(scenario.mass.state.pos, mass)
+    # the shaping is re-based at the new start: the distance to the gap, as VMAS defines it
+    to_gap = torch.linalg.vector_norm(rod.pos - gap, dim=1) * scenario.pos_shaping_factor
+    torch.testing.assert_close(scenario.joint.pos_shaping_pre.view(-1), to_gap)
+    # no start: VMAS's own draw, the team below the wall
+    plain = other.JointPassage()
+    vmas.make_env(plain, num_envs=n, seed=0)
+    ys = torch.stack([agent.state.pos[:, 1] for agent in plain.world.agents])
+    assert bool((ys < -plain.passage_width / 2).all())
+    for bad in (dict(near_gap_fraction=1.5), dict(near_gap_depth=-0.1)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            vmas.make_env(other.JointPassage(), num_envs=2, seed=0, **bad)
+
+
 def test_other_env_vmas(tmp_path, load_example, read_json):
     pytest.importorskip("vmas", reason="the VMAS example needs `pip install vmas`")
     result, history = load_example("other_env").main(["--smoke", "--run-dir", str(tmp_path)])
