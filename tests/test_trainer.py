@@ -199,3 +199,36 @@ def test_a_failed_run_is_checkpointed_at_its_last_good_iteration(tmp_path, monke
     assert all(
         torch.isfinite(v).all() for v in state["state"]["update"].values() if v.is_floating_point()
     )
+
+
+def test_the_rollback_snapshot_is_a_deep_copy_of_the_state():
+    import copy
+    from collections import OrderedDict
+
+    from torchrl_collab.training.trainer import snapshot
+
+    weight = torch.arange(3.0)
+    state = {
+        "update": OrderedDict(w=weight),
+        "optimizers": {"actor": [{"state": {0: {"exp_avg": torch.ones(2)}}, "lr": 0.1}]},
+        "last_shares": (torch.tensor([0.5, 0.5]), None),
+        "counters": {"iteration": 3, "elapsed": math.inf},
+    }
+    copied, reference = snapshot(state), copy.deepcopy(state)
+    assert type(copied["update"]) is OrderedDict and type(copied["last_shares"]) is tuple
+    weight.add_(1.0)  # the live state moves on
+    state["optimizers"]["actor"][0]["state"][0]["exp_avg"].mul_(5.0)
+    state["optimizers"]["actor"][0]["lr"] = 0.2
+    state["counters"]["iteration"] = 4
+
+    def same(a, b):
+        if isinstance(a, torch.Tensor):
+            return torch.equal(a, b)
+        if isinstance(a, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+        if isinstance(a, (list, tuple)):
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+        return a == b
+
+    assert same(copied, reference)  # what deepcopy kept, untouched by the changes
+    assert not same(copied, state)
