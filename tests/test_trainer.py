@@ -232,3 +232,13 @@ def test_the_rollback_snapshot_is_a_deep_copy_of_the_state():
 
     assert same(copied, reference)  # what deepcopy kept, untouched by the changes
     assert not same(copied, state)
+
+
+def test_the_snapshot_keeps_a_module_state_dicts_versions():
+    from torchrl_collab.training.trainer import snapshot
+
+    module = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.BatchNorm1d(2))
+    state = module.state_dict()
+    copied = snapshot(state)
+    assert copied._metadata == state._metadata  # load_state_dict reads the versions
+    module.load_state_dict(copied)  # loads as the original would

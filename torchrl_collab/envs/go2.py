@@ -155,8 +155,8 @@ def leg_ik_xyz(
     x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, *, offset: torch.Tensor, spec: Go2Spec = GO2
 ) -> torch.Tensor:
     """:func:`leg_ik` on the foot's coordinates given apart, with ``offset = side *
-    thigh_offset`` (``d``) precomputed: the gait's inner loop builds them so, and this form
-    runs its arithmetic in place, a third fewer tensor ops than written out.
+    thigh_offset`` (``d``) precomputed: the gait's inner loop builds them so. The arithmetic
+    runs in place on this call's own tensors (the inputs are left as they are).
 
     >>> q = torch.tensor([[0.2, 0.7, -1.4]], dtype=torch.float64)
     >>> s = torch.tensor([1.0], dtype=torch.float64)

@@ -670,7 +670,10 @@ def snapshot(tree):
     if isinstance(tree, torch.Tensor):
         return tree.detach().clone()
     if type(tree) in (dict, OrderedDict):  # state_dicts; subclasses fall to deepcopy
-        return type(tree)((key, snapshot(value)) for key, value in tree.items())
+        copied = type(tree)((key, snapshot(value)) for key, value in tree.items())
+        if hasattr(tree, "_metadata"):  # a module state_dict's versions, which loading reads
+            copied._metadata = copy.deepcopy(tree._metadata)
+        return copied
     if type(tree) in (list, tuple):
         return type(tree)(snapshot(value) for value in tree)
     return copy.deepcopy(tree)
