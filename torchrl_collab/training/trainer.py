@@ -658,8 +658,8 @@ class Trainer:
 def snapshot(tree):
     """A deep copy of nested dicts, lists and tuples of tensors: each tensor cloned, other
     leaves deep-copied. What ``copy.deepcopy`` returns (but for tensors shared between two
-    entries, which come back as two copies), in a fifth of its time on the Trainer's state
-    (1.5 against 7.2 ms at the gate's defaults), which is taken after every iteration.
+    entries, which come back as two copies), in about a quarter of its time on the Trainer's state
+    (2.0 against 7.2 ms at the gate's defaults), which is taken after every iteration.
 
     >>> state = {"w": torch.zeros(2), "groups": [{"lr": 0.1}]}
     >>> copied = snapshot(state)
