@@ -252,7 +252,8 @@ class JointPassage(joint_passage.Scenario):
             self._start_near_gap(chosen)
 
     def _start_near_gap(self, chosen: torch.Tensor) -> None:
-        """Move the teams of envs ``chosen`` ``[B]`` below the gap, and re-base the shaping."""
+        """Move the teams of envs ``chosen`` ``[B]`` onto the path through the (first) gap, and
+        re-base the shaping."""
         B, device = self.world.batch_dim, self.world.device
         half = self.joint_length / 2
         flip = torch.where(torch.rand(B, 1, device=device) < 0.5, torch.pi, 0.0)
@@ -439,8 +440,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--near-gap-fraction",
         type=float,
         default=0.0,
-        help="training only: share of the resets that start the team just below the gap "
-        "(JointPassage; the evaluation's starts stay VMAS's)",
+        help="training only: share of the resets that start the team on the path through the "
+        "gap, from 0.3 m below the wall to inside it (JointPassage; the evaluation's starts "
+        "stay VMAS's)",
     )
     # the multiplier: the recipes' alpha and cap (TrainConfig's), a wider step bound for a
     # run of 15 iterations (see the module docstring)

@@ -17,7 +17,7 @@ Safe Reinforcement Learning". Each iteration (see ``Trainer.iteration``):
    (``--budget-horizon discounted``, or no episode ended: ``H = 1 / (1 - gamma)``);
    then both critics.
 
-    python recipes/gate_safe_happo.py                     # the gate: 2.4M frames, ~6-7 min on 2 cores
+    python recipes/gate_safe_happo.py                     # the gate: 2.4M frames, ~6 min on 2 cores
     python recipes/gate_safe_happo.py --scene corridor --total-frames 3000000
     python recipes/gate_safe_happo.py --resume runs/safe_happo_gate_s0
 """

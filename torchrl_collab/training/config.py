@@ -81,7 +81,7 @@ class TrainConfig:
 
     The defaults are the gate's fastest recipe on a 2-core CPU (README, *the time
     to solve*): 2.4M frames of 25-step rollouts (more updates and multiplier steps per
-    frame), about 6 to 7 minutes. They depart from the paper in three places: each
+    frame), about 6 minutes (342 to 382 s on four seeds). They depart from the paper in three places: each
     multiplier step is bounded (``lagrangian_max_step``), so a large ``alpha``
     keeps pressing on a small late violation without an early spike of lambda
     that freezes learning; training prices a clearance margin
