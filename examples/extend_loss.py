@@ -103,18 +103,20 @@ class SpacingCost(Transform):
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
-        agents = tensordict_reset.get("agents").batch_size  # [*B, n]
-        tensordict_reset.set(COST_KEY, torch.zeros(*agents, 1))
-        tensordict_reset.set(TERM_KEY, torch.zeros(*agents[:-1], 1))
-        tensordict_reset.set(EPISODE_KEY, torch.zeros(*agents[:-1], 1))
+        batch = tensordict_reset.get("agents").batch_size[:-1]  # [*B]
+        tensordict_reset.set(EPISODE_KEY, torch.zeros(*batch, 1))
         return tensordict_reset
 
-    def transform_observation_spec(self, spec: Composite) -> Composite:
-        # the cost is an observation entry, as ("agents", "cost") is in TransportEnv
+    def transform_reward_spec(self, spec: Composite) -> Composite:
+        # signals of the step, in the reward spec as ("agents", "cost") is in TransportEnv
         spec["agents"]["cost_spacing"] = Unbounded((*spec["agents"].shape, 1))
         if "cost_terms" not in spec.keys():
             spec["cost_terms"] = Composite(shape=spec.shape)
         spec["cost_terms"]["spacing"] = Unbounded((*spec.shape, 1))
+        return spec
+
+    def transform_observation_spec(self, spec: Composite) -> Composite:
+        # the running episode sum is carried from step to step: an observation entry
         spec["episode"]["cost_spacing"] = Unbounded((*spec.shape, 1))
         return spec
 

@@ -129,9 +129,9 @@ def test_the_training_env_prices_the_margin_unless_it_is_off():
     from torchrl_collab.training import TrainConfig, build_env, parse_config
 
     env = build_env(TrainConfig(num_envs=2, num_threads=1))  # the gate's default: 0.1 m
-    assert ("cost_terms", "clearance") in env.observation_spec.keys(True)
+    assert ("cost_terms", "clearance") in env.full_reward_spec.keys(True)
     plain = build_env(TrainConfig(clearance_margin=0.0, num_envs=2, num_threads=1))
-    assert ("cost_terms", "clearance") not in plain.observation_spec.keys(True)
+    assert ("cost_terms", "clearance") not in plain.full_reward_spec.keys(True)
     flag = parse_config(["--clearance-margin", "0"], description="", defaults=TrainConfig())
     assert flag.clearance_margin == 0.0
     with pytest.raises(ValueError, match="--clearance-margin"):

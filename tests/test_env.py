@@ -144,6 +144,46 @@ def test_partial_reset_touches_only_the_requested_envs():
     assert torch.allclose(qpos[keep][:, :2].float(), before["agents", "position"][keep, 0])
 
 
+def test_later_steps_and_resets_never_write_into_earlier_outputs():
+    """The env hands out its step count, contact flags and falls uncopied, so it must never
+    write them in place afterwards: a rollout's stored steps would change under it."""
+    env = make_env("gate", num_envs=4, seed=0, max_steps=3)
+    td = env.reset()
+    outputs, snapshots = [], []
+    for _ in range(7):  # two truncations, each a reset of every env, and partial resets
+        td.set(("agents", "action"), torch.rand(4, 2, 3) * 2 - 1)
+        step, td = env.step_and_maybe_reset(td)
+        outputs.append(step["next"])
+        snapshots.append(step["next"].clone())
+        if len(outputs) == 2:  # a partial reset between two steps
+            td.set("_reset", torch.tensor([[True], [False], [False], [True]]))
+            td = env.reset(td)
+    keys = [
+        "step_count",
+        ("agents", "collision"),
+        ("agents", "fell"),
+        ("payload", "collision"),
+        ("episode", "length"),
+    ]
+    for out, snap in zip(outputs, snapshots, strict=True):
+        for key in keys:
+            assert torch.equal(out[key], snap[key]), key
+    assert [int(o["step_count"][1]) for o in outputs] == [1, 2, 3, 1, 2, 3, 1]
+    assert [int(o["step_count"][0]) for o in outputs] == [1, 2, 1, 2, 3, 1, 2]
+
+
+def test_the_terms_are_signals_of_the_step_not_carried_to_the_next_root():
+    env = make_env("gate", num_envs=2, seed=0)
+    rewards = set(env.full_reward_spec.keys(True, True))
+    assert {("agents", "reward"), ("agents", "cost"), ("reward_terms", "move_forward")} <= rewards
+    assert ("agents", "cost") not in env.full_observation_spec.keys(True, True)
+    td = env.reset()
+    td.set(("agents", "action"), torch.zeros(2, 2, 3))
+    step, root = env.step_and_maybe_reset(td)
+    assert ("cost_terms", "collision") in step["next"].keys(True, True)
+    assert "cost_terms" not in root.keys() and ("agents", "cost") not in root.keys(True, True)
+
+
 def test_truncation_at_the_step_limit():
     env = TransportEnv("gate", num_envs=2, seed=0, max_steps=5)
     td = env.rollout(5)

@@ -447,8 +447,6 @@ class PlanarTeamModel:
 
     name = "planar"
     gravity = False
-    #: planar bases never fall: the env skips :meth:`fallen` (all False) at every step
-    can_fall = False
     default_timestep = 0.0175
     #: implicit in the actuators' velocity gains: keeps the stiff velocity actuators stable
     #: at the coarse timestep

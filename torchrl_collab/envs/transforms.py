@@ -6,7 +6,10 @@ documented keys, so it works on any env that provides them (not only
 ``[*B, 1]``, under its own key (``("reward_terms", name)`` or
 ``("cost_terms", name)``, for logging) and adds it to the team signal
 broadcast to every agent: ``("agents", "reward")`` or ``("agents", "cost")``,
-shape ``[*B, n_agents, 1]``. Terms are additive, so their order does not matter;
+shape ``[*B, n_agents, 1]``. A term's key is in the env's reward spec, as the team
+signals are: a per-step signal of the transition, found under ``"next"`` and not
+carried into the next step's root by ``step_mdp`` (which carries every observation
+entry, at a cost per entry on every step). Terms are additive, so their order does not matter;
 :class:`CostPenalty` must come after the cost terms and :class:`EpisodeMetrics`
 last.
 
@@ -47,6 +50,21 @@ def _check_weight(owner: str, name: str, value: float) -> float:
     if not value >= 0 or value == float("inf"):
         raise ValueError(f"{owner}: {name} must be a finite number >= 0, got {value}")
     return value
+
+
+def _scalar(value: float | int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``value`` as a 0-dim CPU tensor: the constant operand of a term's ops.
+
+    A Python number is wrapped into a new tensor at every op it enters, which is about half
+    the cost of an op on the env's ``[B, 1]`` tensors; a 0-dim tensor is not wrapped, and it
+    mixes with tensors on any device as a number would (a CPU scalar operand).
+
+    Examples:
+        >>> mask = torch.tensor([[True], [False]])
+        >>> (mask * _scalar(5.0)).squeeze(-1).tolist()  # bool * float32 -> float32
+        [5.0, 0.0]
+    """
+    return torch.tensor(value, dtype=dtype)
 
 
 def _distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -94,18 +112,14 @@ class _TeamTerm(Transform):
         next_tensordict.set(self.team_key, team + value.unsqueeze(-2))
         return next_tensordict
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
-        shape = tensordict_reset.get(TEAM_COST_KEY).shape[:-2]
-        tensordict_reset.set(self.term_key, torch.zeros(*shape, 1, device=tensordict_reset.device))
-        return tensordict_reset
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        # a signal of the step, as the team reward and cost are: nothing to write at reset
         _set_spec(
-            observation_spec,
+            reward_spec,
             self.term_key,
-            Unbounded((*observation_spec.shape, 1), device=observation_spec.device),
+            Unbounded((*reward_spec.shape, 1), device=reward_spec.device),
         )
-        return observation_spec
+        return reward_spec
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise RuntimeError(
@@ -144,13 +158,14 @@ class MoveForwardReward(_TeamTerm):
             in_keys=[position_key, destination_key], term_key=term_key, team_key=TEAM_REWARD_KEY
         )
         self.weight = _check_weight("MoveForwardReward", "weight", weight)
+        self._weight = _scalar(self.weight)
         self.position_key, self.destination_key = position_key, destination_key
 
     def term(self, tensordict, next_tensordict):
         destination = next_tensordict.get(self.destination_key)
         before = _distance(tensordict.get(self.position_key), destination)
         after = _distance(next_tensordict.get(self.position_key), destination)
-        return (after < before) * self.weight  # bool * float -> float32
+        return (after < before) * self._weight  # bool * float32 -> float32
 
 
 class DestinationReward(_TeamTerm):
@@ -195,6 +210,9 @@ class DestinationReward(_TeamTerm):
                 f"DestinationReward: hold_steps must be None or an integer >= 1, got {hold_steps}"
             )
         self.radius, self.hold_steps = float(radius), hold_steps
+        self._weight, self._radius = _scalar(self.weight), _scalar(self.radius)
+        # the steps left to hold after the arrival step, hold_steps - (step_count - 1)
+        self._hold_after = _scalar(int(hold_steps or 0) + 1, torch.int64)
         self.position_key, self.destination_key = position_key, destination_key
         self.step_count_key = step_count_key
 
@@ -202,11 +220,12 @@ class DestinationReward(_TeamTerm):
         distance = _distance(
             next_tensordict.get(self.position_key), next_tensordict.get(self.destination_key)
         )
-        inside = distance < self.radius
+        inside = distance < self._radius
         if self.hold_steps is None:
-            return inside * self.weight
-        elapsed_before = next_tensordict.get(self.step_count_key) - 1
-        return inside * (self.weight * (self.hold_steps - elapsed_before).clamp_min(1))
+            return inside * self._weight
+        # t = step_count - 1 steps elapsed before this one: pays w_d (hold_steps - t), >= w_d
+        remaining = (self._hold_after - next_tensordict.get(self.step_count_key)).clamp_min_(1)
+        return (remaining * self._weight).mul_(inside)
 
 
 class OpposingCommandCost(_TeamTerm):
@@ -236,6 +255,7 @@ class OpposingCommandCost(_TeamTerm):
             in_keys=[command_key, position_key], term_key=term_key, team_key=TEAM_COST_KEY
         )
         self.weight = _check_weight("OpposingCommandCost", "weight", weight)
+        self._weight, self._zero = _scalar(self.weight), _scalar(0.0)
         self.command_key, self.position_key = command_key, position_key
         self._pairs: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -252,13 +272,14 @@ class OpposingCommandCost(_TeamTerm):
         command = next_tensordict.get(self.command_key)
         position = tensordict.get(self.position_key)
         first, second = self._pair_index(position.shape[-2], position.device)
-        # [*B, P, 2]; index_select(-2, i) is position[..., i, :], at less cost
+        # [*B, P, 2]; index_select(-2, i) is position[..., i, :], at less cost (all pairs by
+        # broadcasting, [*B, n, n, 2], costs twice as much at n = 2)
         link = position.index_select(-2, second) - position.index_select(-2, first)
         along_first = (command.index_select(-2, first) * link).sum(-1)
         along_second = (command.index_select(-2, second) * link).sum(-1)
         # the link's length scales both projections alike: the sign is what counts
-        opposing = (along_first * along_second < 0).sum(-1, keepdim=True)
-        return opposing * self.weight
+        opposing = (along_first * along_second < self._zero).sum(-1, keepdim=True)
+        return opposing * self._weight
 
 
 class CollisionCost(_TeamTerm):
@@ -285,15 +306,17 @@ class CollisionCost(_TeamTerm):
             raise ValueError("CollisionCost: collision_keys must name at least one entry")
         super().__init__(in_keys=list(collision_keys), term_key=term_key, team_key=TEAM_COST_KEY)
         self.weight = _check_weight("CollisionCost", "weight", weight)
+        self._weight, self._zero = _scalar(self.weight), _scalar(0.0)
         self.collision_keys = list(collision_keys)
 
     def term(self, tensordict, next_tensordict):
         batch_dims = len(_batch_shape(next_tensordict, self.team_key))
-        count = 0
+        count = None
         for key in self.collision_keys:
-            points = next_tensordict.get(key)
-            count = count + (points > 0).flatten(batch_dims).sum(-1, keepdim=True)
-        return count * self.weight
+            points = next_tensordict.get(key) > self._zero
+            points = points.flatten(batch_dims).sum(-1, keepdim=True)
+            count = points if count is None else count + points
+        return count * self._weight
 
 
 class ClearanceCost(_TeamTerm):
@@ -345,15 +368,17 @@ class ClearanceCost(_TeamTerm):
         super().__init__(in_keys=list(clearance_keys), term_key=term_key, team_key=TEAM_COST_KEY)
         self.margin = margin
         self.weight = _check_weight("ClearanceCost", "weight", weight)
+        self._margin, self._weight = _scalar(margin), _scalar(self.weight)
         self.clearance_keys = list(clearance_keys)
 
     def term(self, tensordict, next_tensordict):
         batch_dims = len(_batch_shape(next_tensordict, self.team_key))
-        count = 0
+        count = None
         for key in self.clearance_keys:
-            near = next_tensordict.get(key) < self.margin
-            count = count + near.flatten(batch_dims).sum(-1, keepdim=True)
-        return count * self.weight
+            near = next_tensordict.get(key) < self._margin
+            near = near.flatten(batch_dims).sum(-1, keepdim=True)
+            count = near if count is None else count + near
+        return count * self._weight
 
 
 class CostPenalty(Transform):
@@ -381,12 +406,13 @@ class CostPenalty(Transform):
     ):
         super().__init__(in_keys=[cost_key], out_keys=[reward_key])
         self.coeff = _check_weight("CostPenalty", "coeff", coeff)
+        self._coeff = _scalar(self.coeff)
         self.reward_key, self.cost_key = reward_key, cost_key
 
     def _step(self, tensordict, next_tensordict):
         reward = next_tensordict.get(self.reward_key)
         cost = next_tensordict.get(self.cost_key)
-        return next_tensordict.set(self.reward_key, reward - self.coeff * cost.to(reward.dtype))
+        return next_tensordict.set(self.reward_key, reward - self._coeff * cost.to(reward.dtype))
 
     def forward(self, tensordict):
         raise RuntimeError("CostPenalty works inside a TransformedEnv.")
@@ -445,6 +471,9 @@ class EpisodeMetrics(Transform):
             in_keys=[position_key, destination_key, reward_key, cost_key, *collision_keys]
         )
         self.control_dt, self.max_steps = float(control_dt), int(max_steps)
+        self._control_dt = _scalar(self.control_dt)  # int64 length * float32 -> float32
+        self._horizon = _scalar(self.max_steps * self.control_dt)
+        self._zero, self._one, self._tiny = _scalar(0.0), _scalar(1, torch.int64), _scalar(1e-9)
         self.position_key, self.destination_key = position_key, destination_key
         self.collision_keys = list(collision_keys)
         self.reward_key, self.cost_key = reward_key, cost_key
@@ -478,21 +507,18 @@ class EpisodeMetrics(Transform):
             before = self._fresh(tensordict.get(self.position_key))
         before = dict(before.items())  # one pass over the running values, not a get per entry
         batch_dims = position.ndim - 1
-        reward = next_tensordict.get(self.reward_key).mean(-2)
-        cost = next_tensordict.get(self.cost_key).mean(-2)
         touched = before["collided"]
         for key in self.collision_keys:
-            touched = touched | (next_tensordict.get(key) > 0).flatten(batch_dims).any(
-                -1, keepdim=True
-            )
+            hit = (next_tensordict.get(key) > self._zero).flatten(batch_dims)
+            touched = touched | hit.any(-1, keepdim=True)
         path_length = before["path_length"] + _distance(position, tensordict.get(self.position_key))
         start = before["start_position"]
         goal = next_tensordict.get(self.destination_key) - start
-        along = ((position - start) * goal).sum(-1, keepdim=True) / torch.linalg.vector_norm(
-            goal, dim=-1, keepdim=True
-        ).clamp_min(1e-9)
-        straightness = torch.where(path_length > 1e-9, along / path_length.clamp_min(1e-9), 0.0)
-        length = before["length"] + 1
+        along = ((position - start) * goal).sum(-1, keepdim=True)
+        along = along / torch.linalg.vector_norm(goal, dim=-1, keepdim=True).clamp_min(1e-9)
+        moved = path_length > self._tiny
+        straightness = torch.where(moved, along / path_length.clamp_min(1e-9), self._zero)
+        length = before["length"] + self._one
         fell_now = next_tensordict.get(self.fell_key, None)
         fell_now = (
             torch.zeros_like(before["fell"])
@@ -501,20 +527,18 @@ class EpisodeMetrics(Transform):
         )
         # a fall also terminates the episode, as a failure
         arrived = next_tensordict.get("terminated") & ~fell_now
-        done = next_tensordict.get("done")
-        elapsed = length * self.control_dt
+        # the paper counts a trial that does not arrive as the full horizon
+        cut_short = next_tensordict.get("done") & ~arrived
+        duration = torch.where(cut_short, self._horizon, length * self._control_dt)
         failure = next_tensordict.get("physics_failure", None)
         values = {
-            "reward": before["reward"] + reward,
-            "cost": before["cost"] + cost,
+            "reward": before["reward"] + next_tensordict.get(self.reward_key).mean(-2),
+            "cost": before["cost"] + next_tensordict.get(self.cost_key).mean(-2),
             "collided": touched,
             "arrived": arrived,  # a new tensor already
             "fell": before["fell"] | fell_now,
             "straightness": straightness,
-            # the paper counts a trial that does not arrive as the full horizon
-            "duration_s": torch.where(
-                done & ~arrived, self.max_steps * self.control_dt, elapsed
-            ).to(torch.float32),
+            "duration_s": duration,
             "path_length": path_length,
             "length": length,
             "physics_failure": before["physics_failure"]

@@ -120,9 +120,10 @@ class TransportEnv(EnvBase):
       rods, 1 for two robots): the world ``(x, y)`` where each collision point first
       touched an obstacle during the step (at the first physics substep in contact),
       0 where it touched nothing (read it where ``collision`` is 1).
-    - ``("agents", "reward")`` (reward spec) and ``("agents", "cost")``
-      (observation spec, since two reward keys would make ``env.reward_key``
-      ambiguous): ``[B, n, 1]``, zero here.
+    - ``("agents", "reward")`` and ``("agents", "cost")``, ``[B, n, 1]``, zero here: both in
+      the reward spec, signals of the step (so ``env.reward_keys`` lists both, and the
+      singular ``env.reward_key`` is ambiguous; TorchRL's collectors and this library's
+      losses name their keys).
     - ``"done"``, ``"terminated"``, ``"truncated"``: ``[B, 1]``.
 
     At reset the payload centre is drawn uniformly in the scene's start region,
@@ -378,6 +379,12 @@ class TransportEnv(EnvBase):
         self._destination = torch.tensor(self.scene.destination, dtype=torch.float32).repeat(B, 1)
         self._destination_agents = self._destination[:, None].expand(B, n, 2)
         self._step_count = torch.zeros(B, 1, dtype=torch.int64)
+        # 0-dim operands: a Python number is wrapped into a new tensor at every op it enters
+        self._one = torch.tensor(1, dtype=torch.int64)
+        self._max_steps = torch.tensor(self.max_steps, dtype=torch.int64)
+        self._max_steps_float = torch.tensor(float(self.max_steps))
+        self._arrival_radius = torch.tensor(float(self.arrival_radius))
+        self._no_contact = torch.tensor(0.0, dtype=torch.float64)
         self._last_position = torch.zeros(B, n, 2)
         self._collision = torch.zeros(B, n, 4)
         self._payload_collision = torch.zeros(B, 1)
@@ -401,7 +408,6 @@ class TransportEnv(EnvBase):
             collision=Bounded(0.0, 1.0, (B, n, 4), device=dev),
             linear_command=Unbounded((B, n, 2), device=dev),
             fell=Categorical(2, (B, n, 1), dtype=torch.bool, device=dev),
-            cost=Unbounded((B, n, 1), device=dev),
             shape=(B, n),
             device=dev,
         )
@@ -445,7 +451,12 @@ class TransportEnv(EnvBase):
             device=dev,
         )
         self.reward_spec = Composite(
-            agents=Composite(reward=Unbounded((B, n, 1), device=dev), shape=(B, n), device=dev),
+            agents=Composite(
+                reward=Unbounded((B, n, 1), device=dev),
+                cost=Unbounded((B, n, 1), device=dev),
+                shape=(B, n),
+                device=dev,
+            ),
             shape=(B,),
             device=dev,
         )
@@ -493,12 +504,15 @@ class TransportEnv(EnvBase):
             self._place_obstacles(ids, SceneLayout(**start["layout"].to_dict()))
         self.batch.forward(ids_np)
         self.controller.reset(ids)
-        self._step_count[ids] = 0
         self._last_position[ids] = robots.to(torch.float32)
+        # out of place: earlier steps' tensordicts hold these tensors (see _step_envs)
+        self._step_count = self._step_count.index_fill(0, ids, 0)
         robot_contacts, payload_contacts = self._contacts(self._sensordata[ids])
-        self._collision[ids] = robot_contacts.to(torch.float32)
-        self._payload_collision[ids] = payload_contacts.to(torch.float32)
-        self._fell[ids] = False
+        self._collision = self._collision.index_copy(0, ids, robot_contacts.to(torch.float32))
+        self._payload_collision = self._payload_collision.index_copy(
+            0, ids, payload_contacts.to(torch.float32)
+        )
+        self._fell = self._fell.index_fill(0, ids, False)
         if self.contact_positions:
             self._contact_xy[ids] = 0.0
 
@@ -602,18 +616,20 @@ class TransportEnv(EnvBase):
                 failed[error_ids] = True
             if failed.any():
                 self._recover(np.flatnonzero(failed))
-        if getattr(self.team_model, "can_fall", True):  # planar bases never fall
-            self._fell.copy_(self.team_model.fallen(self._qpos).unsqueeze(-1))
+        # The step count, the contact flags and the falls are new tensors at every step (and
+        # every reset), never written in place: the step's output holds them, uncopied, and the
+        # tensordicts of earlier steps hold their predecessors.
+        self._fell = self.team_model.fallen(self._qpos).unsqueeze(-1)  # planar bases: all False
 
         # Any contact during the step's substeps: a contact sensor counts the contacts it
         # found (>= 0), so the substeps' sum is > 0 exactly where their max is (NaN: neither),
         # and the sum over the substep dimension is the cheaper reduction.
         robot_contacts, payload_contacts = self._contacts(self._recorded.sum(1))
-        self._collision.copy_(robot_contacts)
-        self._payload_collision.copy_(payload_contacts)
+        self._collision = robot_contacts.to(torch.float32)
+        self._payload_collision = payload_contacts.to(torch.float32)
         if self.contact_positions:
             self._contact_xy.copy_(self._first_contact_positions())
-        self._step_count += 1
+        self._step_count = self._step_count + self._one
         c, s = yaw.cos(), yaw.sin()
         vx, vy = command[..., 0], command[..., 1]
         linear_command = torch.stack([c * vx - s * vy, s * vx + c * vy], -1)
@@ -638,7 +654,7 @@ class TransportEnv(EnvBase):
     def _contacts(self, sensordata: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Which collision points touch, as bools: the robots' ``[k, n, 4]``, the payload's
         ``[k, 1]``."""
-        hit = sensordata.index_select(1, self._contact_points) > 0
+        hit = sensordata.index_select(1, self._contact_points) > self._no_contact
         robots = hit[:, : 4 * self.n_agents].view(-1, self.n_agents, 4)
         if not len(self._payload_points):
             return robots, torch.zeros(sensordata.shape[0], 1, dtype=torch.bool)
@@ -689,24 +705,22 @@ class TransportEnv(EnvBase):
             parts.append(ranges)
         blocks = torch.cat(parts, -1)  # [B, n, F]
         observation = blocks.index_select(1, self._cyclic).view(B, n, -1)
-        elapsed = self._step_count.to(torch.float32) / self.max_steps
+        elapsed = self._step_count.to(torch.float32) / self._max_steps_float
         payload_position = payload[:, :2]
         state = torch.cat(
             [blocks.reshape(B, -1), payload_position, cos[:, n], sin[:, n], elapsed], -1
         )
 
-        zeros = torch.zeros(B, n, 1)
         agents = {
             "observation": observation,
             "position": position,
             "velocity": velocity,
             "yaw": yaw,
-            "collision": self._collision.clone(),
+            "collision": self._collision,
             "linear_command": linear_command
             if linear_command is not None
             else torch.zeros(B, n, 2),
-            "fell": self._fell.clone(),
-            "cost": zeros,
+            "fell": self._fell,
         }
         if self.range_rays:
             agents["ranges"] = ranges
@@ -714,21 +728,22 @@ class TransportEnv(EnvBase):
             "payload": {
                 "position": payload_position,
                 "yaw": payload[:, 2:3],
-                "collision": self._payload_collision.clone(),
+                "collision": self._payload_collision,
             },
             "state": state,
             "destination": self._destination.clone(),
-            "step_count": self._step_count.clone(),
+            "step_count": self._step_count,
         }
         if reset_ids is None:
             arrived = (
                 torch.linalg.vector_norm(payload_position - self._destination, dim=-1, keepdim=True)
-                < self.arrival_radius
+                < self._arrival_radius
             )
             fell = self._fell.any(1)
             terminated = (arrived | fell) & ~failed
-            truncated = ((self._step_count >= self.max_steps) | failed) & ~terminated
-            agents["reward"] = zeros.clone()
+            truncated = ((self._step_count >= self._max_steps) | failed) & ~terminated
+            agents["reward"] = torch.zeros(B, n, 1)
+            agents["cost"] = torch.zeros(B, n, 1)
             out.update(
                 terminated=terminated,
                 truncated=truncated,
