@@ -154,6 +154,25 @@ def test_opposing_command_cost_sums_over_pairs_for_three_robots():
     assert nxt["cost_terms", "opposing_command"].item() == 2.0
 
 
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_opposing_command_cost_matches_the_pairwise_definition(n):
+    """Random teams: the count of pairs (i < j) whose commands project on the link with
+    opposite signs (two robots take a shorter path than more)."""
+    g = torch.Generator().manual_seed(n)
+    agents = torch.randn(64, n, 2, generator=g)
+    command = torch.randn(64, n, 2, generator=g)
+    td, nxt = _pair(agents_before=agents, command=command, n=n, batch=64)
+    got = OpposingCommandCost(weight=2.0)._step(td, nxt)["cost_terms", "opposing_command"]
+    want = torch.zeros(64, 1)
+    for i in range(n):
+        for j in range(i + 1, n):
+            link = agents[:, j] - agents[:, i]
+            opposing = (command[:, i] * link).sum(-1) * (command[:, j] * link).sum(-1) < 0
+            want += 2.0 * opposing[:, None]
+    assert torch.equal(got, want)
+    assert want.sum() > 0
+
+
 def test_collision_cost_counts_points_in_contact():
     collision = torch.zeros(B, N, 4)
     collision[1, 0, 2] = 1.0

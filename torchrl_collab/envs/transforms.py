@@ -271,6 +271,9 @@ class OpposingCommandCost(_TeamTerm):
     def term(self, tensordict, next_tensordict):
         command = next_tensordict.get(self.command_key)
         position = tensordict.get(self.position_key)
+        if position.shape[-2] == 2:  # the paper's team, one pair: a third of the ops below
+            along = (command * position.diff(dim=-2)).sum(-1)  # [*B, 2]: a_i . (p_2 - p_1)
+            return (along.prod(-1, keepdim=True) < self._zero) * self._weight
         first, second = self._pair_index(position.shape[-2], position.device)
         # [*B, P, 2]; index_select(-2, i) is position[..., i, :], at less cost (all pairs by
         # broadcasting, [*B, n, n, 2], costs twice as much at n = 2)
@@ -473,7 +476,7 @@ class EpisodeMetrics(Transform):
         self.control_dt, self.max_steps = float(control_dt), int(max_steps)
         self._control_dt = _scalar(self.control_dt)  # int64 length * float32 -> float32
         self._horizon = _scalar(self.max_steps * self.control_dt)
-        self._zero, self._one, self._tiny = _scalar(0.0), _scalar(1, torch.int64), _scalar(1e-9)
+        self._zero, self._one = _scalar(0.0), _scalar(1, torch.int64)
         self.position_key, self.destination_key = position_key, destination_key
         self.collision_keys = list(collision_keys)
         self.reward_key, self.cost_key = reward_key, cost_key
@@ -516,8 +519,9 @@ class EpisodeMetrics(Transform):
         goal = next_tensordict.get(self.destination_key) - start
         along = ((position - start) * goal).sum(-1, keepdim=True)
         along = along / torch.linalg.vector_norm(goal, dim=-1, keepdim=True).clamp_min(1e-9)
-        moved = path_length > self._tiny
-        straightness = torch.where(moved, along / path_length.clamp_min(1e-9), self._zero)
+        # before the payload moves, along = path_length = 0: 0 / 1e-9 = 0 (and while it has
+        # moved under 1e-9 m, |along| <= path_length keeps the ratio in [-1, 1])
+        straightness = along / path_length.clamp_min(1e-9)
         length = before["length"] + self._one
         fell_now = next_tensordict.get(self.fell_key, None)
         fell_now = (
