@@ -95,8 +95,8 @@ class CollisionPenaltyAsCost(Transform):
     VMAS reports its collision penalty (``collision_reward`` per contact, negative)
     under ``(group, "info", "collision_rew")``; it is already inside the reward. This
     transform takes it out of ``(group, "reward")``, writes it as ``(group, "cost")``
-    (an observation entry, the library's convention) and sums it over the episode at
-    ``(group, "episode_cost")``.
+    (in the reward spec, a signal of the step, as in the library's envs) and sums it over the
+    episode at ``(group, "episode_cost")`` (an observation entry, carried from step to step).
     """
 
     def __init__(self, group: str = "agents", *, penalty_key: str = "collision_rew"):
@@ -116,13 +116,16 @@ class CollisionPenaltyAsCost(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         shape = (*tensordict_reset.get(self.group).batch_size, 1)
-        tensordict_reset.set(self.cost_key, torch.zeros(shape))
         tensordict_reset.set(self.episode_key, torch.zeros(shape))
         return tensordict_reset
 
-    def transform_observation_spec(self, spec):
+    def transform_reward_spec(self, spec):
         group = spec[self.group]
         group["cost"] = Unbounded((*group.shape, 1), device=spec.device)
+        return spec
+
+    def transform_observation_spec(self, spec):
+        group = spec[self.group]
         group["episode_cost"] = Unbounded((*group.shape, 1), device=spec.device)
         return spec
 
