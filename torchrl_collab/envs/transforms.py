@@ -53,7 +53,7 @@ def _check_weight(owner: str, name: str, value: float) -> float:
 
 
 def _scalar(value: float | int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """``value`` as a 0-dim CPU tensor: the constant operand of a term's ops.
+    """``value`` as a 0-dim CPU tensor: the constant operand of a transform's arithmetic.
 
     A Python number is wrapped into a new tensor at every op it enters, which is about half
     the cost of an op on the env's ``[B, 1]`` tensors; a 0-dim tensor is not wrapped, and it
@@ -475,7 +475,7 @@ class EpisodeMetrics(Transform):
         )
         self.control_dt, self.max_steps = float(control_dt), int(max_steps)
         self._control_dt = _scalar(self.control_dt)  # int64 length * float32 -> float32
-        self._horizon = _scalar(self.max_steps * self.control_dt)
+        self._horizon_s = self.max_steps * self.control_dt
         self._zero, self._one = _scalar(0.0), _scalar(1, torch.int64)
         self.position_key, self.destination_key = position_key, destination_key
         self.collision_keys = list(collision_keys)
@@ -533,7 +533,8 @@ class EpisodeMetrics(Transform):
         arrived = next_tensordict.get("terminated") & ~fell_now
         # the paper counts a trial that does not arrive as the full horizon
         cut_short = next_tensordict.get("done") & ~arrived
-        duration = torch.where(cut_short, self._horizon, length * self._control_dt)
+        # masked_fill takes a number: where() with a CPU 0-dim tensor need not mix devices
+        duration = (length * self._control_dt).masked_fill_(cut_short, self._horizon_s)
         failure = next_tensordict.get("physics_failure", None)
         values = {
             "reward": before["reward"] + next_tensordict.get(self.reward_key).mean(-2),
