@@ -299,3 +299,13 @@ def test_the_device_reaches_the_modules_and_the_collector(tmp_path, monkeypatch)
     assert recorded["policy_device"] == torch.device("cuda")
     assert recorded["storing_device"] == torch.device("cuda")
     assert recorded["env_device"] == "cpu"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_short_training_on_the_gpu_keeps_the_update_there(tmp_path):
+    trainer = _trainer(tmp_path / "run", device="cuda", total_frames=40)
+    trainer.train()
+    parameters = list(trainer.update.parameters())
+    assert all(p.device.type == "cuda" for p in parameters)
+    assert all(torch.isfinite(p).all() for p in parameters)
+    assert trainer.frames >= 40

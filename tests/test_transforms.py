@@ -268,3 +268,39 @@ def test_episode_metrics_in_the_env_reset_with_the_episode():
     assert torch.allclose(td["next", "episode", "duration_s"][:, 3], torch.full((3, 1), 0.7))
     summed = td["next", "agents", "reward"][:, :4, 0].sum(1)
     assert torch.allclose(td["next", "episode", "reward"][:, 3], summed, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_the_terms_and_metrics_on_cuda_tensors_match_the_cpu():
+    """Their constants are 0-dim CPU tensors (``_scalar``): they must mix with CUDA data."""
+    agents = torch.tensor([[[0.0, 0.0], [1.2, 0.0]]] * B)
+    command = _commands([[[1.0, 0.0], [-1.0, 0.0]]] * B)
+    collision = torch.zeros(B, N, 4)
+    collision[1, 0, 2] = 1.0
+    after = torch.tensor([[0.5, 0.0], [2.0, 0.1], [0.0, 0.0], [2.0, 0.0]])
+    done = torch.tensor([[False], [True], [True], [False]])
+    terms = [
+        MoveForwardReward(2.0),
+        DestinationReward(10.0, 0.5, hold_steps=200),
+        OpposingCommandCost(1.0),
+        CollisionCost(5.0),
+        CostPenalty(0.5),
+    ]
+    metrics = EpisodeMetrics(control_dt=0.175, max_steps=200)
+    results = []
+    for device in ("cpu", "cuda"):
+        td, nxt = _pair(
+            agents_before=agents,
+            command=command,
+            collision=collision,
+            position_after=after,
+            done=done,
+            terminated=done & torch.tensor([[False], [True], [False], [False]]),
+        )
+        td, nxt = td.to(device), nxt.to(device)
+        td = metrics._reset(td, td)
+        for t in terms:
+            nxt = t._step(td, nxt)
+        results.append(metrics._step(td, nxt).exclude("step_count").cpu())
+    for key in results[0].keys(True, True):
+        torch.testing.assert_close(results[1][key], results[0][key], msg=str(key))
