@@ -327,6 +327,42 @@ def test_team_kinematics_refuses_a_model_it_cannot_read():
         TeamKinematics(model, 2)
 
 
+def test_foot_leveling_lowers_each_foot_target_by_its_rise_under_the_tilted_trunk():
+    """z(leveling c) - z(0) = -c (R31 x + R32 y) at each foothold (x, y), R from MuJoCo."""
+    from torchrl_collab.envs import Go2GaitController
+
+    quat = torch.tensor([0.97, 0.12, -0.2, 0.05])
+    quat = quat / quat.norm()
+    rotation = torch.zeros(9, dtype=torch.float64)
+    mujoco.mju_quat2Mat(rotation.numpy(), quat.double().numpy())
+    r31, r32 = rotation.view(3, 3)[2, :2].float()
+
+    feet = {}
+    for leveling in (0.0, 0.5):
+        env = legged(num_envs=1, controller=Go2GaitController(foot_leveling=leveling))
+        env.reset()
+        controller = env.controller
+        still = torch.zeros(1, env.n_agents, 3)
+        tilted = (
+            quat.expand(1, env.n_agents, 4),
+            torch.full((1, env.n_agents), controller.height),
+            still,
+            still,
+        )
+        controller.trunk_state = lambda state=tilted: state  # an instance attribute
+        q = controller.joint_targets().view(1, env.n_agents, 4, 3)
+        feet[leveling] = leg_fk(q, side=controller._sides, spec=GO2)
+    x, y = controller._nominal.unbind(-1)  # [4] each, the footholds in the trunk frame
+    expected = -0.5 * (r31 * x + r32 * y)
+    assert expected.abs().min() > 0.005  # a tilt every foot feels
+    torch.testing.assert_close(
+        feet[0.5][..., 2] - feet[0.0][..., 2], expected.expand(1, 2, 4), atol=2e-5, rtol=0
+    )
+    torch.testing.assert_close(feet[0.5][..., :2], feet[0.0][..., :2], atol=2e-5, rtol=0)
+    with pytest.raises(ValueError, match=r"foot_leveling must be in \[0, 1\]"):
+        Go2GaitController(foot_leveling=1.5)
+
+
 def test_controller_reads_the_trunk_sensors():
     # after a forward pass the sensors hold the current state: they equal the kinematics
     env = legged(num_envs=2)

@@ -17,7 +17,12 @@ controller computes, in torch and for every leg of every robot of every env at o
    travels from lift-off to the Raibert point ``r + v_foot T_stance / 2 + k (v_measured -
    v_foot)`` on a smooth path (``s - sin(2 pi s) / 2 pi``) lifted by
    ``swing_height sin(pi s)``; feet sit ``height`` under the trunk (plus an integral of
-   the height error against the legs' sag), and stiff stance legs hold the trunk level;
+   the height error against the legs' sag), and stiff stance legs hold the trunk level.
+   A foot at ``(x, y)`` in the trunk frame sits ``R31 x + R32 y`` above the trunk centre in
+   the world (``R`` the trunk's rotation), so its target height is lowered by
+   ``foot_leveling * (R31 x + R32 y)`` at its foothold: at 1 the feet's targets lie level in
+   the world whatever the trunk's tilt (the legs comply with it), at 0 in the trunk's plane
+   (the stance legs resist it with their full stiffness);
 4. analytic leg IK (:func:`~torchrl_collab.envs.go2.leg_ik`) to joint angles, written to
    MuJoCo position actuators (joint PD, ``kp``/``kd``, the Go2's torque limits), which
    MuJoCo applies at every substep in C.
@@ -224,6 +229,9 @@ class Go2GaitController(JointPDController):
         height_integral: gain (1/s) of the integral of the trunk height error.
         heading_gain: stance feet turn by ``-heading_gain * (psi_ref - psi)`` about the
             trunk centre, ``psi_ref`` integrating the commanded yaw rate.
+        foot_leveling: the fraction of the trunk's tilt the feet's targets are levelled by
+            (``[0, 1]``; above). At 0.3 one robot alone tracks its yaw rate with a third less
+            error than at 0 (the README's *Legged tracking*); from about 0.6 robots fall.
         kp, kd: joint PD gains (MuJoCo position actuators).
         decimation: physics substeps per tick (3 at 5 ms: 67 Hz). The trot's torch is the
             controller's cost, once a tick: at 3 it tracks as at 2 (100 Hz; the README's
@@ -257,6 +265,7 @@ class Go2GaitController(JointPDController):
         max_correction: float = 0.3,
         height_integral: float = 2.0,
         heading_gain: float = 1.0,
+        foot_leveling: float = 0.3,
         kp: float = 120.0,
         kd: float = 3.0,
         decimation: int = 3,
@@ -297,6 +306,11 @@ class Go2GaitController(JointPDController):
         if not heading_gain >= 0:
             raise ValueError(f"Go2GaitController: heading_gain must be >= 0, got {heading_gain}")
         self.heading_gain = heading_gain
+        if not 0 <= foot_leveling <= 1:
+            raise ValueError(
+                f"Go2GaitController: foot_leveling must be in [0, 1], got {foot_leveling}"
+            )
+        self.foot_leveling = foot_leveling
         self._offsets = torch.tensor(TROT_OFFSETS)
         hips = spec.hip_positions()
         sides = spec.sides()
@@ -329,6 +343,9 @@ class Go2GaitController(JointPDController):
         self._hip_xy = self._hips[:, :2].contiguous()
         self._foot_z = self.spec.foot_radius - self.height - self._hips[:, 2]
         self._leg_offset = self._sides * self.spec.thigh_offset
+        # -2 foot_leveling (x, y) of each foothold: times half of R31 and R32 (the
+        # quaternion's products, below), the change of each foot's target height
+        self._leveling = (-2.0 * self.foot_leveling * self._nominal).unbind(-1)
         self._phase = torch.zeros(B, n_robots)
         self._anchor = self._nominal.expand(B, n_robots, 4, 2).clone()
         self._target = self._anchor.clone()
@@ -418,6 +435,12 @@ class Go2GaitController(JointPDController):
         # swing_height sin(pi s): in the hip frame z = lift - height - sag + r_foot - z_hip
         lift = torch.sin(s_swing * math.pi).mul_(self.swing_height).masked_fill_(stance, 0.0)
         z = lift.sub_(self._lift[..., None]).add_(self._foot_z)
+        if self.foot_leveling:
+            # R31 = 2 (x z - w y), R32 = 2 (y z + w x): how far the trunk's x and y axes rise
+            half_r31 = (qx * qz).sub_(w * qy)[..., None]
+            half_r32 = (qy * qz).add_(w * qx)[..., None]
+            level_x, level_y = self._leveling
+            z.addcmul_(half_r31, level_x).addcmul_(half_r32, level_y)
         hip_xy = xy - self._hip_xy
         x, y = hip_xy.unbind(-1)
         q = leg_ik_xyz(x, y, z, offset=self._leg_offset, spec=self.spec)  # [B, n, 4, 3]
