@@ -100,3 +100,49 @@ def test_update_throughput_pairs_the_two_runs_of_each_repeat(tmp_path, monkeypat
     ratios = [h / m for h, m in zip(happo, mappo, strict=True)]
     assert row["paired_ratio"] == statistics.median(ratios)
     assert row["ratio"] == statistics.median(happo) / statistics.median(mappo)
+
+
+def test_env_overhead_layers_wrap_what_they_name_and_time_the_physics_apart(load_benchmark):
+    import time
+
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_collab.envs import TransportEnv
+    from torchrl_collab.envs.transforms import EpisodeMetrics, _TeamTerm
+
+    bench = load_benchmark("env_overhead")
+    layers = bench.build_layers("gate", num_envs=2, threads=1)
+    assert tuple(layers) == bench.LAYERS
+    assert type(layers["base"]) is TransportEnv
+    kinds = {
+        name: [type(t) for t in env.transform]
+        for name, env in layers.items()
+        if isinstance(env, TransformedEnv)
+    }
+    assert kinds["wrapper"] == []
+    assert len(kinds["terms"]) == 4 and all(issubclass(k, _TeamTerm) for k in kinds["terms"])
+    assert kinds["metrics"] == [EpisodeMetrics]
+    assert kinds["full"] == kinds["terms"] + kinds["metrics"]
+    # every layer steps its own simulations
+    bases = {id(getattr(env, "base_env", env)) for env in layers.values()}
+    assert len(bases) == len(layers)
+
+    class Sleeper:
+        def advance(self, seconds):
+            time.sleep(seconds)
+
+    sleeper = Sleeper()
+    clock = bench.PhysicsClock(sleeper)
+    start = time.perf_counter()
+    sleeper.advance(0.05)
+    time.sleep(0.05)  # outside the physics: not counted
+    assert 0.05 <= clock.seconds < time.perf_counter() - start - 0.04
+
+    result = bench.measure("gate", num_envs=2, threads=1, rounds=2, steps=2)
+    for row in result["layers"].values():
+        assert row["python_ms"] > 0 and row["physics_ms"] > 0 and row["implied_ratio"] > 0
+    full, wrapper = result["layers"]["full"], result["layers"]["wrapper"]
+    assert result["cost_ms"]["four_terms"] == (
+        result["layers"]["terms"]["python_ms"] - wrapper["python_ms"]
+    )
+    assert full["implied_ratio"] == result["raw_ms"] / (full["physics_ms"] + full["python_ms"])
