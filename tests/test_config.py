@@ -730,7 +730,7 @@ def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
     assert gate.entropy_coeff == TrainConfig().entropy_coeff == 0.01
 
 
-@pytest.mark.parametrize("scene", ["gate_narrow", "corridor", "forest"])
+@pytest.mark.parametrize("scene", ["gate_narrow", "forest"])
 def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
     # the gate trains 2.4M frames of 25-step rollouts with a margin and hard-start replay; the
     # README's rows of these scenes were trained with 100-step rollouts, 8.1M frames, no
@@ -750,6 +750,16 @@ def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
         ["--scene", scene, "--total-frames", "50"], description="", defaults=TrainConfig()
     )
     assert frames.total_frames == 50 and "total_frames" not in frames.scene_defaults
+
+
+def test_the_corridor_trains_long_with_the_gates_margin_and_hard_starts():
+    corridor = parse_config(["--scene", "corridor"], description="", defaults=TrainConfig())
+    assert (corridor.rollout_steps, corridor.total_frames) == (100, 8_100_000)
+    assert (corridor.clearance_margin, corridor.clearance_weight) == (0.1, 5.0)
+    assert corridor.hard_start_fraction == 0.25
+    assert corridor.scene_defaults == {"rollout_steps": 100, "total_frames": 8_100_000}
+    uniform = ["--scene", "corridor", "--hard-start-fraction", "0"]
+    assert parse_config(uniform, description="", defaults=TrainConfig()).hard_start_fraction == 0
 
 
 def test_a_config_saved_before_a_field_existed_loads_as_it_ran(tmp_path):

@@ -39,18 +39,22 @@ ROBOT_NAMES = ROBOTS
 TRACKINGS = ("ideal", "legged")
 TEAM_NAMES = tuple(TEAMS)
 
-#: The recipe the narrow gate, the corridor and the forest were trained and measured with
-#: (README, *Beyond the gate*): 100-step rollouts, 8.1M frames, no clearance margin, uniform
-#: starts. The gate's defaults moved to 25-step rollouts, 2.4M frames, a margin weighed like a
-#: contact and a quarter of the resets replaying hard starts (README, *the time to solve*
-#: and *Hard starts*); those scenes keep the recipe their results come from until they are
-#: rerun.
+#: The recipe the narrow gate and the forest were trained and measured with (README, *Beyond
+#: the gate*): 100-step rollouts, 8.1M frames, no clearance margin, uniform starts. The gate's
+#: defaults moved to 25-step rollouts, 2.4M frames, a margin weighed like a contact and a
+#: quarter of the resets replaying hard starts (README, *the time to solve* and *Hard
+#: starts*); those scenes keep the recipe their results come from until they are rerun.
 LONG_ROLLOUTS: dict[str, object] = {
     "rollout_steps": 100,
     "total_frames": 8_100_000,
     "clearance_margin": 0.0,
     "hard_start_fraction": 0.0,
 }
+
+#: The corridor, rerun on 2026-12-24: the long rollouts and frames, with the gate's margin and
+#: hard-start replay. Without them seed 0 touched the entrance's lower corner in 1 to 3 % of
+#: its trials; with them 0 % on seeds 0 and 1 (README, *Beyond the gate*).
+CORRIDOR: dict[str, object] = {"rollout_steps": 100, "total_frames": 8_100_000}
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
 #: :func:`parse_config` to the flags a user did not set (see the module's docstring);
@@ -64,7 +68,7 @@ LONG_ROLLOUTS: dict[str, object] = {
 SCENE_DEFAULTS: dict[str, dict[str, object]] = {
     **{scene: {} for scene in SCENE_NAMES},
     "gate_narrow": dict(LONG_ROLLOUTS),
-    "corridor": dict(LONG_ROLLOUTS),
+    "corridor": dict(CORRIDOR),
     "forest": {**LONG_ROLLOUTS, "range_rays": 24, "entropy_coeff": 0.0},
 }
 
@@ -89,7 +93,9 @@ class TrainConfig:
     obstacle costs as much as one contact point), which the evaluation does not
     count; and a quarter of the training resets replay the starts of episodes that
     came within 0.1 m of an obstacle (``hard_start_fraction``), where the evaluation's
-    starts are uniform. The other scenes keep their recipe (:data:`LONG_ROLLOUTS`).
+    starts are uniform. The narrow gate and the forest keep their recipe
+    (:data:`LONG_ROLLOUTS`); the corridor trains its long rollouts and frames with the margin
+    and the replay (:data:`CORRIDOR`).
     """
 
     method: str = field(default="safe_happo", metadata={"cli": False})
