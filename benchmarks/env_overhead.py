@@ -88,21 +88,21 @@ def measure(scene: str, num_envs: int, threads: int, rounds: int, steps: int) ->
     bases = {name: getattr(env, "base_env", env) for name, env in envs.items()}
     clocks = {name: PhysicsClock(base.controller) for name, base in bases.items()}
     tds = {name: env.reset() for name, env in envs.items()}
-    any_base = bases["full"]
+    full_base = bases["full"]
     spec = envs["full"].full_action_spec["agents", "action"]
     low, high = spec.space.low, spec.space.high
 
-    raw = mujoco.batch.Batch(any_base.mj_model, num_envs, nthread=threads)
-    raw.state[:] = any_base.batch.state
+    raw = mujoco.batch.Batch(full_base.mj_model, num_envs, nthread=threads)
+    raw.state[:] = full_base.batch.state
     raw.forward()
     ctrl, rng = raw.bind("ctrl"), np.random.default_rng(0)
-    bounds = np.tile(any_base.team.robot.command_bounds, any_base.n_agents)
+    bounds = np.tile(full_base.team.robot.command_bounds, full_base.n_agents)
 
     def raw_round() -> float:
         start = time.perf_counter()
         for _ in range(steps):
             ctrl[:] = rng.uniform(-bounds, bounds, size=ctrl.shape)
-            raw.step(nstep=any_base.frame_skip)
+            raw.step(nstep=full_base.frame_skip)
         return (time.perf_counter() - start) / steps * 1e3
 
     def env_round(name: str) -> tuple[float, float]:
