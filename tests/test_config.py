@@ -132,6 +132,7 @@ NON_DEFAULT = dict(
     team="hetero",
     range_rays=4,
     randomise_scene=True,
+    layout_ramp_frames=30,
     corridor_width_range=(1.2, 1.4),
     corner_deg_range=(100.0, 130.0),
     collector_backend="process",  # recorded, not started
@@ -532,6 +533,10 @@ CHECKS = {
         and b("safe_happo").recorded["evaluate"]["env_kwargs"]["range_rays"] == v
     ),
     "randomise_scene": lambda b, v: b("safe_happo").env.base_env.scene.name == "corridor_family",
+    "layout_ramp_frames": lambda b, v: (  # in control steps of each env; training only
+        b("safe_happo").env.base_env.layout_ramp.steps == v // NON_DEFAULT["num_envs"]
+        and "layout_ramp" not in str(b("safe_happo").recorded["evaluate"]["env_kwargs"])
+    ),
     "corridor_width_range": lambda b, v: (
         b("safe_happo").env.base_env.scene.extras["corridor_width_range"] == v
     ),
@@ -717,23 +722,23 @@ def test_scene_defaults_table_holds_valid_fields_for_every_scene():
 
 
 def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
-    from torchrl_collab.training.config import LONG_ROLLOUTS
+    from torchrl_collab.training.config import LONG_TRAINING
 
     forest = parse_config(["--scene", "forest"], description="", defaults=TrainConfig())
     assert forest.range_rays == 24 and forest.entropy_coeff == 0.0
-    assert forest.scene_defaults == {**LONG_ROLLOUTS, "range_rays": 24, "entropy_coeff": 0.0}
+    assert forest.scene_defaults == {**LONG_TRAINING, "range_rays": 24, "entropy_coeff": 0.0}
     bonus = ["--scene", "forest", "--entropy-coeff", "0.01"]
     explicit = parse_config(bonus, description="", defaults=TrainConfig())
     assert explicit.entropy_coeff == 0.01
-    assert explicit.scene_defaults == {**LONG_ROLLOUTS, "range_rays": 24}
+    assert explicit.scene_defaults == {**LONG_TRAINING, "range_rays": 24}
     gate = parse_config(["--scene", "gate"], description="", defaults=TrainConfig())
     assert gate.entropy_coeff == TrainConfig().entropy_coeff == 0.01
 
 
-@pytest.mark.parametrize("scene", ["gate_narrow", "forest"])
+@pytest.mark.parametrize("scene", ["gate_narrow"])
 def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
     # the gate trains 2.4M frames of 25-step rollouts with a margin and hard-start replay; the
-    # README's rows of these scenes were trained with 100-step rollouts, 8.1M frames, no
+    # README's rows of the narrow gate were trained with 100-step rollouts, 8.1M frames, no
     # margin and uniform starts
     config = parse_config(["--scene", scene], description="", defaults=TrainConfig())
     assert (config.rollout_steps, config.total_frames, config.clearance_margin) == (
@@ -752,11 +757,36 @@ def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
     assert frames.total_frames == 50 and "total_frames" not in frames.scene_defaults
 
 
+@pytest.mark.parametrize("scene", ["corridor", "forest"])
+def test_the_corridor_and_forest_train_long_with_the_gates_margin_and_hard_starts(scene):
+    config = parse_config(["--scene", scene], description="", defaults=TrainConfig())
+    assert (config.rollout_steps, config.total_frames) == (100, 8_100_000)
+    assert (config.clearance_margin, config.clearance_weight) == (0.1, 5.0)
+    assert config.hard_start_fraction == 0.25
+    assert config.layout_ramp_frames == 0  # the fixed scene: nothing to widen
+
+
+def test_the_corridor_family_widens_its_ranges_by_default():
+    family = ["--scene", "corridor", "--randomise-scene"]
+    config = parse_config(family, description="", defaults=TrainConfig())
+    assert config.layout_ramp_frames == 4_000_000
+    assert config.scene_defaults == {
+        "rollout_steps": 100,
+        "total_frames": 8_100_000,
+        "layout_ramp_frames": 4_000_000,
+    }
+    off = parse_config(
+        family + ["--layout-ramp-frames", "0"], description="", defaults=TrainConfig()
+    )
+    assert off.layout_ramp_frames == 0 and "layout_ramp_frames" not in off.scene_defaults
+    gates = parse_config(["--randomise-scene"], description="", defaults=TrainConfig())
+    assert gates.layout_ramp_frames == 0  # the gate family trains on its full ranges
+    with pytest.raises(SystemExit):  # the error names the flag (argparse prints it)
+        parse_config(["--layout-ramp-frames", "10"], description="", defaults=TrainConfig())
+
+
 def test_the_corridor_trains_long_with_the_gates_margin_and_hard_starts():
     corridor = parse_config(["--scene", "corridor"], description="", defaults=TrainConfig())
-    assert (corridor.rollout_steps, corridor.total_frames) == (100, 8_100_000)
-    assert (corridor.clearance_margin, corridor.clearance_weight) == (0.1, 5.0)
-    assert corridor.hard_start_fraction == 0.25
     assert corridor.scene_defaults == {"rollout_steps": 100, "total_frames": 8_100_000}
     uniform = ["--scene", "corridor", "--hard-start-fraction", "0"]
     assert parse_config(uniform, description="", defaults=TrainConfig()).hard_start_fraction == 0

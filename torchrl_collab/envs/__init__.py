@@ -1,6 +1,7 @@
 """Batched MuJoCo transport environments and the paper's reward, cost and metric transforms."""
 
 from torchrl_collab.envs.controllers import LowLevelController, PlanarVelocityController
+from torchrl_collab.envs.curriculum import LayoutRamp
 from torchrl_collab.envs.factory import PAPER_WEIGHTS, make_env
 from torchrl_collab.envs.gait import Go2GaitController, JointPDController
 from torchrl_collab.envs.go2 import GO2, Go2Spec
@@ -47,6 +48,7 @@ from torchrl_collab.envs.transport import ROBOT_FEATURES, ROBOTS, TransportEnv
 __all__ = [
     "ClearanceCost",
     "HardStartReplay",
+    "LayoutRamp",
     "CollisionCost",
     "CostPenalty",
     "DestinationReward",

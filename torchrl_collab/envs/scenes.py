@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from torchrl_collab.envs.curriculum import spread_uniform
 from torchrl_collab.envs.team import (
     OBSTACLE_BIT,
     OBSTACLE_HEIGHT,
@@ -122,7 +123,9 @@ class TransportScene:
             layout of the compiled model).
         sample_layout: ``(n, generator) -> [n, len(movable), 2]`` float64
             centres, or a :class:`SceneLayout` (centres, sizes, headings and the
-            destination of each env); required when ``movable`` is not empty.
+            destination of each env); required when ``movable`` is not empty. A scene
+            family's (``extras["family_of"]``) also takes ``spread`` in ``[0, 1]``: draw on
+            the middle ``spread`` of each range (:class:`~torchrl_collab.envs.LayoutRamp`).
         range_rays: default number of range-finder rays per robot (0: none),
             for scenes whose obstacles the robots cannot know from their
             positions alone.
@@ -356,7 +359,8 @@ def gate_family(
     arena_width: float = 6.0,
 ) -> TransportScene:
     """The gate with its ``width``, ``depth`` and lateral ``offset`` drawn uniformly in these
-    ranges (m) for every env at every reset.
+    ranges (m) for every env at every reset. ``sample_layout(n, generator, spread)`` draws
+    them on the middle ``spread`` of each range (:mod:`~torchrl_collab.envs.curriculum`).
 
     The start region is the one of the deepest gate; the destination stays at
     (2.5, 0) wherever the gate is, so a policy that must find the gate needs to
@@ -386,8 +390,8 @@ def gate_family(
     )
     room, halves = deepest.obstacles[:4], deepest.obstacles[4:]
 
-    def sample_layout(n: int, generator: torch.Generator) -> SceneLayout:
-        u = torch.rand(n, 3, generator=generator, dtype=torch.float64)
+    def sample_layout(n: int, generator: torch.Generator, spread: float = 1.0) -> SceneLayout:
+        u = spread_uniform(n, 3, generator, spread)
         low = torch.tensor([r[0] for r in ranges.values()], dtype=torch.float64)
         high = torch.tensor([r[1] for r in ranges.values()], dtype=torch.float64)
         w, d, o = (low + u * (high - low)).unbind(-1)
@@ -541,6 +545,9 @@ def corridor_family(
 ) -> TransportScene:
     """The corridor with its ``width`` (m) and ``corner_deg`` drawn uniformly in these ranges
     for every env at every reset; the destination follows the second corridor.
+    ``sample_layout(n, generator, spread)`` draws them on the middle ``spread`` of each
+    range (:mod:`~torchrl_collab.envs.curriculum`): with 0, every env gets the middle
+    corridor.
 
     Examples:
         >>> import torch
@@ -567,8 +574,8 @@ def corridor_family(
     exits = torch.stack([length + length * turn.cos(), length * turn.sin()], -1)
     bounds = _corridor_bounds(sweep["destination"].tolist(), exits.tolist())
 
-    def sample_layout(n: int, generator: torch.Generator) -> SceneLayout:
-        u = torch.rand(n, 2, generator=generator, dtype=torch.float64)
+    def sample_layout(n: int, generator: torch.Generator, spread: float = 1.0) -> SceneLayout:
+        u = spread_uniform(n, 2, generator, spread)
         (w_lo, w_hi), (c_lo, c_hi) = ranges["width"], ranges["corner_deg"]
         drawn = corridor_walls(
             length, w_lo + u[:, 0] * (w_hi - w_lo), c_lo + u[:, 1] * (c_hi - c_lo)

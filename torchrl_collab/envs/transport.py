@@ -27,6 +27,7 @@ from torchrl_collab.envs.controllers import (
     PlanarVelocityController,
     read_only_tensor,
 )
+from torchrl_collab.envs.curriculum import LayoutRamp
 from torchrl_collab.envs.ranging import PlanarRangeFinders
 from torchrl_collab.envs.scenes import ObstacleGeometry, SceneLayout, TransportScene, make_scene
 from torchrl_collab.envs.starts import HardStartBuffer, HardStartReplay
@@ -177,6 +178,12 @@ class TransportEnv(EnvBase):
             :class:`~torchrl_collab.envs.starts.HardStartReplay`: draw a share of the
             resets from the starts of episodes that touched an obstacle or passed near one
             (``None``: every start uniform).
+        layout_ramp: a training-time curriculum for a scene family,
+            :class:`~torchrl_collab.envs.curriculum.LayoutRamp`: draw the layouts on the
+            middle ``layout_ramp.spread(steps_taken)`` of the family's ranges (``None``:
+            the full ranges).
+        steps_taken: control steps each env is taken to have run already (a resumed run's);
+            :attr:`steps_taken` counts on from it at every step.
 
     Examples:
         >>> import torch
@@ -215,6 +222,8 @@ class TransportEnv(EnvBase):
         clearance: bool = False,
         clearance_cutoff: float = 1.0,
         hard_starts: HardStartReplay | None = None,
+        layout_ramp: LayoutRamp | None = None,
+        steps_taken: int = 0,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -272,6 +281,21 @@ class TransportEnv(EnvBase):
             if hard_starts is not None
             else None
         )
+        if layout_ramp is not None:
+            if not isinstance(layout_ramp, LayoutRamp):
+                raise ValueError(
+                    f"layout_ramp must be None or a LayoutRamp, got {type(layout_ramp).__name__}"
+                )
+            if "family_of" not in self.scene.extras:
+                raise ValueError(
+                    f"layout_ramp needs a scene family (gate_family, corridor_family), got "
+                    f"scene {self.scene.name!r}"
+                )
+        if isinstance(steps_taken, bool) or not isinstance(steps_taken, int) or steps_taken < 0:
+            raise ValueError(f"steps_taken must be an integer >= 0, got {steps_taken!r}")
+        self.layout_ramp = layout_ramp
+        #: control steps each env has run (from ``steps_taken``): the layout ramp's clock
+        self.steps_taken = steps_taken
         # the hard-start criterion measures clearances whether or not they are reported
         self._near = hard_starts.clearance if hard_starts is not None else 0.0
 
@@ -527,7 +551,11 @@ class TransportEnv(EnvBase):
             "yaw": _uniform((k, self.n_agents), self.scene.robot_yaw_range, gen),
         }
         if self._movable_names:
-            layout = self.scene.sample_layout(k, gen)
+            if self.layout_ramp is None:
+                layout = self.scene.sample_layout(k, gen)
+            else:
+                spread = self.layout_ramp.spread(self.steps_taken)
+                layout = self.scene.sample_layout(k, gen, spread=spread)
             if isinstance(layout, torch.Tensor):
                 layout = SceneLayout(centre=layout)
             fields["layout"] = TensorDict(
@@ -630,6 +658,7 @@ class TransportEnv(EnvBase):
         if self.contact_positions:
             self._contact_xy.copy_(self._first_contact_positions())
         self._step_count = self._step_count + self._one
+        self.steps_taken += 1
         c, s = yaw.cos(), yaw.sin()
         vx, vy = command[..., 0], command[..., 1]
         linear_command = torch.stack([c * vx - s * vy, s * vx + c * vy], -1)

@@ -63,6 +63,10 @@ class EnvAdapter:
         if state is not None:
             raise ValueError(f"{type(self).__name__} has no RNG state to restore, got one.")
 
+    def resume_at(self, steps_taken: int) -> None:
+        """On ``--resume``: each env has run ``steps_taken`` control steps before (for the
+        env's own schedules, such as a layout ramp). Default: nothing to do."""
+
     def evaluate(self, policy, config) -> Any:
         """The final evaluation of ``policy`` under the run's ``config``, or ``None``.
 
@@ -128,6 +132,9 @@ class TransportEnvAdapter(EnvAdapter):
 
     def set_rng_state(self, state: torch.Tensor) -> None:
         self.base_env._generator.set_state(state)
+
+    def resume_at(self, steps_taken: int) -> None:
+        self.base_env.steps_taken = steps_taken  # the layout ramp's clock (LayoutRamp)
 
     def evaluate(self, policy, config):
         from torchrl_collab.evaluation import evaluate

@@ -23,6 +23,7 @@ from torchrl_collab.allocation import (
 )
 from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
+from torchrl_collab.envs.curriculum import LayoutRamp
 from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, forest, make_scene
 from torchrl_collab.envs.starts import HardStartReplay
 from torchrl_collab.envs.team import make_team
@@ -74,14 +75,19 @@ def sensing_kwargs(config: TrainConfig) -> dict:
 
 
 def build_env(
-    config: TrainConfig, *, num_envs: int | None = None, seed: int | None = None
+    config: TrainConfig,
+    *,
+    num_envs: int | None = None,
+    seed: int | None = None,
+    steps_taken: int = 0,
 ) -> TransformedEnv:
     """The training env: :func:`make_env` on :func:`build_scene` (the scene or its family),
     with the config's team (:data:`~torchrl_collab.envs.TEAMS`) and the robots'
     :func:`sensing_kwargs`, with the cost penalty if the method is reward-only and the
     clearance cost if ``clearance_margin`` is set and the hard-start replay if
     ``hard_start_fraction`` is (training only: the evaluation builds its own env, without
-    them)."""
+    them), and the layout ramp if ``layout_ramp_frames`` is, its clock at ``steps_taken``
+    control steps of each env (a collector worker's at the iteration it starts at)."""
     penalty = config.cost_penalty if config.method in PENALTY_METHODS else None
     extra = {}
     if config.tracking == "legged":  # planar bases that follow commands as the Go2 does
@@ -92,6 +98,10 @@ def build_env(
             capacity=config.hard_start_capacity,
             clearance=config.hard_start_clearance,
         )
+    if config.layout_ramp_frames:
+        # each env takes total_frames / num_envs steps, whatever share of them a worker holds
+        steps = max(1, config.layout_ramp_frames // config.num_envs)
+        extra.update(layout_ramp=LayoutRamp(steps), steps_taken=steps_taken)
     return make_env(
         build_scene(config),
         team=make_team(config.team),
@@ -168,7 +178,10 @@ class WorkerEnv:
 
     def __call__(self) -> TransformedEnv:
         torch.manual_seed(self.seed)
-        return build_env(self.config, num_envs=self.num_envs, seed=self.seed)
+        steps_taken = self.start_iteration * self.config.rollout_steps
+        return build_env(
+            self.config, num_envs=self.num_envs, seed=self.seed, steps_taken=steps_taken
+        )
 
     def __repr__(self) -> str:
         return (

@@ -8,7 +8,8 @@ Per-scene settings live in one table, :data:`SCENE_DEFAULTS`: for the chosen
 ``--scene``, :func:`parse_config` applies its entries to every flag the user did
 not set on the command line (they take precedence over a recipe's defaults, and
 an explicit flag over them), and records what it applied in the config's
-``scene_defaults``, so ``config.json`` shows where each value came from.
+``scene_defaults``, so ``config.json`` shows where each value came from. With
+``--randomise-scene``, :data:`FAMILY_DEFAULTS` is applied over it the same way.
 """
 
 from __future__ import annotations
@@ -39,11 +40,11 @@ ROBOT_NAMES = ROBOTS
 TRACKINGS = ("ideal", "legged")
 TEAM_NAMES = tuple(TEAMS)
 
-#: The recipe the narrow gate and the forest were trained and measured with (README, *Beyond
-#: the gate*): 100-step rollouts, 8.1M frames, no clearance margin, uniform starts. The gate's
-#: defaults moved to 25-step rollouts, 2.4M frames, a margin weighed like a contact and a
-#: quarter of the resets replaying hard starts (README, *the time to solve* and *Hard
-#: starts*); those scenes keep the recipe their results come from until they are rerun.
+#: The recipe the narrow gate was trained and measured with (README, *Beyond the gate*):
+#: 100-step rollouts, 8.1M frames, no clearance margin, uniform starts. The gate's defaults
+#: moved to 25-step rollouts, 2.4M frames, a margin weighed like a contact and a quarter of
+#: the resets replaying hard starts (README, *the time to solve* and *Hard starts*); the
+#: narrow gate keeps the recipe its results come from until it is rerun.
 LONG_ROLLOUTS: dict[str, object] = {
     "rollout_steps": 100,
     "total_frames": 8_100_000,
@@ -51,10 +52,12 @@ LONG_ROLLOUTS: dict[str, object] = {
     "hard_start_fraction": 0.0,
 }
 
-#: The corridor, rerun on 2026-12-24: the long rollouts and frames, with the gate's margin and
-#: hard-start replay. Without them seed 0 touched the entrance's lower corner in 1 to 3 % of
-#: its trials; with them 0 % on seeds 0 and 1 (README, *Beyond the gate*).
-CORRIDOR: dict[str, object] = {"rollout_steps": 100, "total_frames": 8_100_000}
+#: The long rollouts and frames with the gate's margin and hard-start replay: the corridor's
+#: and the forest's recipe since 2026-12-24. Without them the corridor's seed 0 touched the
+#: entrance's lower corner in 1 to 3 % of its trials, with them 0 % on seeds 0 and 1; the
+#: forest (seed 0) fell from 11 % collisions with the replay alone and 9 % with the margin
+#: alone to 4 % with both (README, *Beyond the gate*).
+LONG_TRAINING: dict[str, object] = {"rollout_steps": 100, "total_frames": 8_100_000}
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
 #: :func:`parse_config` to the flags a user did not set (see the module's docstring);
@@ -68,8 +71,20 @@ CORRIDOR: dict[str, object] = {"rollout_steps": 100, "total_frames": 8_100_000}
 SCENE_DEFAULTS: dict[str, dict[str, object]] = {
     **{scene: {} for scene in SCENE_NAMES},
     "gate_narrow": dict(LONG_ROLLOUTS),
-    "corridor": dict(CORRIDOR),
-    "forest": {**LONG_ROLLOUTS, "range_rays": 24, "entropy_coeff": 0.0},
+    "corridor": dict(LONG_TRAINING),
+    "forest": {**LONG_TRAINING, "range_rays": 24, "entropy_coeff": 0.0},
+}
+
+#: Settings of a scene's *family* (``--randomise-scene``) that differ from the scene's own,
+#: applied over :data:`SCENE_DEFAULTS` the same way. The corridor family widens its ranges
+#: from the middle corridor over its first 4M frames (:class:`~torchrl_collab.envs.LayoutRamp`):
+#: drawn over the whole ranges from the start, every early episode collided at the sharp
+#: corners, the multipliers climbed before any arrived, and the team learnt to stop in the
+#: first corridor (0 % arrival on every held-out variant, two runs); with the ramp it
+#: arrives (README, *Sensing policies on unseen gates*).
+FAMILY_DEFAULTS: dict[str, dict[str, object]] = {
+    **{scene: {} for scene in SCENE_NAMES},
+    "corridor": {"layout_ramp_frames": 4_000_000},
 }
 
 
@@ -93,9 +108,9 @@ class TrainConfig:
     obstacle costs as much as one contact point), which the evaluation does not
     count; and a quarter of the training resets replay the starts of episodes that
     came within 0.1 m of an obstacle (``hard_start_fraction``), where the evaluation's
-    starts are uniform. The narrow gate and the forest keep their recipe
-    (:data:`LONG_ROLLOUTS`); the corridor trains its long rollouts and frames with the margin
-    and the replay (:data:`CORRIDOR`).
+    starts are uniform. The narrow gate keeps its recipe (:data:`LONG_ROLLOUTS`); the
+    corridor and the forest train their long rollouts and frames with the margin and the
+    replay (:data:`LONG_TRAINING`).
     """
 
     method: str = field(default="safe_happo", metadata={"cli": False})
@@ -196,6 +211,15 @@ class TrainConfig:
             "help": "train on the scene's family: its dimensions drawn per env at every reset "
             "within the ranges below (gate: width, depth, offset; corridor: width, corner; "
             "the forest redraws its trees in any case); pair it with --range-rays"
+        },
+    )
+    layout_ramp_frames: int = field(
+        default=0,
+        metadata={
+            "help": "with --randomise-scene: frames over which the family's ranges widen from "
+            "their middle variant to the full ranges (torchrl_collab.envs.LayoutRamp; training "
+            "only, the evaluation draws over the full ranges; the corridor family: 4M, from "
+            "FAMILY_DEFAULTS); 0: the full ranges from the start"
         },
     )
     gate_width_range: tuple[float, float] = field(
@@ -468,6 +492,14 @@ class TrainConfig:
             raise ValueError(
                 f"--forest-narrow-fraction draws the forest's trees; --scene is {self.scene!r}"
             )
+        if not self.layout_ramp_frames >= 0:
+            raise ValueError(f"--layout-ramp-frames must be >= 0, got {self.layout_ramp_frames}")
+        if self.layout_ramp_frames and not (self.randomise_scene and self.scene != "forest"):
+            raise ValueError(
+                "--layout-ramp-frames widens a scene family's ranges: it needs "
+                "--randomise-scene on a gate or the corridor, got "
+                f"--scene {self.scene} with randomise_scene={self.randomise_scene}"
+            )
         self.scene_family_kwargs()  # ranges that cannot be built raise here
         self._validate_collector()
 
@@ -668,7 +700,7 @@ def scene_defaults(scene: str, explicit: set[str], table: dict | None = None) ->
     entries = table.get(scene, {})
     unknown = sorted(set(entries) - known)
     if unknown:
-        raise ValueError(f"SCENE_DEFAULTS[{scene!r}]: unknown fields {unknown}")
+        raise ValueError(f"defaults of scene {scene!r}: unknown fields {unknown}")
     return {k: v for k, v in entries.items() if k not in explicit}
 
 
@@ -690,8 +722,9 @@ def _explicit_fields(parser: argparse.ArgumentParser, argv: list[str] | None) ->
 def parse_config(argv: list[str] | None, *, description: str, defaults: TrainConfig) -> TrainConfig:
     """Parse ``argv`` into a validated :class:`TrainConfig` (errors exit with a clear message).
 
-    The scene's entries of :data:`SCENE_DEFAULTS` replace the recipe's defaults of
-    the flags not given in ``argv``; ``config.scene_defaults`` records them.
+    The scene's entries of :data:`SCENE_DEFAULTS` (and with ``--randomise-scene`` of
+    :data:`FAMILY_DEFAULTS` over them) replace the recipe's defaults of the flags not
+    given in ``argv``; ``config.scene_defaults`` records them.
     With ``--resume RUN_DIR`` the saved ``config.json`` of that run is loaded
     instead, so the continued run uses exactly the same hyperparameters; only how it
     runs may change (:data:`RESUME_MAY_CHANGE`: MuJoCo threads, the Ray address, the
@@ -709,7 +742,10 @@ def parse_config(argv: list[str] | None, *, description: str, defaults: TrainCon
     values = {**vars(args), "method": defaults.method}
     if not values["resume"]:
         try:
-            applied = scene_defaults(values["scene"], _explicit_fields(parser, argv))
+            explicit = _explicit_fields(parser, argv)
+            applied = scene_defaults(values["scene"], explicit)
+            if values["randomise_scene"]:
+                applied.update(scene_defaults(values["scene"], explicit, FAMILY_DEFAULTS))
         except ValueError as err:
             parser.error(str(err))
         values.update(applied, scene_defaults=applied)

@@ -552,6 +552,8 @@ class Trainer:
         self.elapsed, self.rollbacks = counters["elapsed"], counters["rollbacks"]
         self.history = list(saved["history"])
         self.env_adapter.set_rng_state(state["env_generator"])
+        # every iteration steps each env rollout_steps times, on every backend
+        self.env_adapter.resume_at(self.iteration_count * self.config.rollout_steps)
         torch.set_rng_state(state["torch_rng"])
 
     # ---------------------------------------------------------------- logging
