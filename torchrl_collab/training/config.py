@@ -55,8 +55,8 @@ LONG_ROLLOUTS: dict[str, object] = {
 #: The long rollouts and frames with the gate's margin and hard-start replay: the corridor's
 #: and the forest's recipe since 2026-12-24. Without them the corridor's seed 0 touched the
 #: entrance's lower corner in 1 to 3 % of its trials, with them 0 % on seeds 0 and 1; the
-#: forest (seed 0) fell from 11 % collisions with the replay alone and 9 % with the margin
-#: alone to 4 % with both (README, *Beyond the gate*).
+#: forest fell from 11 and 15 % collisions with the replay alone (seeds 0 and 1) and 9 % with
+#: the margin alone (seed 0) to 4 % with both on both seeds (README, *Beyond the gate*).
 LONG_TRAINING: dict[str, object] = {"rollout_steps": 100, "total_frames": 8_100_000}
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
