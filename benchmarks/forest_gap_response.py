@@ -14,7 +14,8 @@ It also splits the contacts by column and by the free width of that column's mid
 many of them the team touched one of that column's trees (``by_gap``). A policy that
 only ever threads the middle gap collides where that gap is narrower than the team.
 And it splits the collided trials by the rod's heading at the start (``by_start_heading``:
-side by side, diagonal, in line).
+side by side, diagonal, in line), and the trials that ran out of time by the middle gap of
+the column they stopped before (``stalls_by_gap``).
 
 Usage::
 
@@ -118,6 +119,57 @@ def contacts_by_gap(result, edges: tuple[float, ...] = GAP_EDGES) -> list[dict]:
     return rows
 
 
+def stalls_by_gap(result, edges: tuple[float, ...] = GAP_EDGES) -> list[dict]:
+    """Where the trials that neither arrived nor collided (they ran out of time) stopped:
+    per bin of the free width of the middle gap of the column ahead of them (the first
+    column whose x their payload never reached), ``stalled`` trials and the mean
+    ``distance_m`` from the payload's last position to that column's x.
+
+    A trial that passed every column and still ran out of time is counted under
+    ``gap_m = None``.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> layout = torch.tensor([[[1.0, -0.3], [1.0, 0.3]], [[1.0, -0.9], [1.0, 0.9]]])
+        >>> paths = torch.tensor([[[-1.0, 0.0], [-0.5, 0.0]], [[-1.0, 0.0], [2.0, 0.0]]])
+        >>> result = SimpleNamespace(obstacle_layout=layout, payload_paths=paths,
+        ...     scene_spec=SimpleNamespace(extras={"tree_radius": 0.2}),
+        ...     outcomes=lambda: {"collided": [False, False], "arrived": [False, True]})
+        >>> [(r["gap_m"], r["stalled"], r["distance_m"]) for r in stalls_by_gap(result)
+        ...  if r["stalled"]]
+        [((0.0, 0.6), 1, 1.5)]
+    """
+    layout, paths = result.obstacle_layout, result.payload_paths  # [T, 2 C, 2], [T, S, 2]
+    if layout is None or layout.shape[1] % 2:
+        raise ValueError("stalls_by_gap needs a forest evaluation (trees in columns of two)")
+    outcome = result.outcomes()
+    collided = torch.tensor(outcome["collided"], dtype=torch.bool)
+    arrived = torch.tensor(outcome["arrived"], dtype=torch.bool)
+    stalled = ~collided & ~arrived
+    radius = result.scene_spec.extras["tree_radius"]
+    column_x = layout[:, 0::2, 0]  # [T, C]
+    gap = layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * radius  # [T, C]
+    reached = paths[..., 0].amax(1, keepdim=True) >= column_x  # [T, C]
+    ahead = (~reached).float().argmax(1)  # the first column not reached
+    passed_all = reached.all(1)
+    ids = torch.arange(len(layout))
+    gap_ahead, x_ahead = gap[ids, ahead], column_x[ids, ahead]
+    distance = x_ahead - paths[:, -1, 0]
+    rows = []
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        inside = stalled & ~passed_all & (gap_ahead >= low) & (gap_ahead < high)
+        rows.append(
+            {
+                "gap_m": (low, high if math.isfinite(high) else None),
+                "stalled": int(inside.sum()),
+                "distance_m": round(distance[inside].mean().item(), 3) if inside.any() else None,
+            }
+        )
+    rows.append({"gap_m": None, "stalled": int((stalled & passed_all).sum()), "distance_m": None})
+    return rows
+
+
 def collisions_by_start_heading(result, edges: tuple[float, ...] = (0.0, 0.33, 0.66, 1.0)):
     """Trials and collided trials per bin of ``|cos|`` of the rod's start heading (robot 0
     to robot 1): near 0 the team starts side by side, near 1 in line along the strip.
@@ -178,11 +230,13 @@ def main(argv=None) -> dict:
     )
     by_gap = contacts_by_gap(result)
     by_heading = collisions_by_start_heading(result)
+    stalls = stalls_by_gap(result)
     row = {
         **result.row(),
         **gap_response(result),
         "by_gap": by_gap,
         "by_start_heading": by_heading,
+        "stalls_by_gap": stalls,
         "checkpoint": args.checkpoint,
     }
     print(result.markdown(config.method))
@@ -195,6 +249,15 @@ def main(argv=None) -> dict:
     for r in by_heading:
         low, high = r["abs_cos_heading"]
         print(f"| {low:g}-{high:g} | {r['trials']} | {r['collided']} |")
+    print("| middle gap ahead m | stalled (ran out of time) | mean distance to it m |")
+    print("|---|---|---|")
+    for r in stalls:
+        if r["gap_m"] is None:
+            shown = "past every column"
+        else:
+            low, high = r["gap_m"]
+            shown = f"{low:g}-{high:g}" if high is not None else f">= {low:g}"
+        print(f"| {shown} | {r['stalled']} | {r['distance_m']} |")
     print(json.dumps(row))
     if args.json:
         Path(args.json).write_text(json.dumps(row, indent=1))

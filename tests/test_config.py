@@ -115,6 +115,7 @@ NON_DEFAULT = dict(
     hard_start_fraction=0.4,
     hard_start_clearance=0.2,
     hard_start_capacity=64,
+    hard_start_timeouts=True,
     opposing_weight=0.0,
     actor_lr=1e-3,
     critic_lr=2e-3,
@@ -462,6 +463,9 @@ CHECKS = {
     ),
     "hard_start_clearance": lambda b, v: (
         b("safe_happo").env.base_env.hard_starts.settings.clearance == v
+    ),
+    "hard_start_timeouts": lambda b, v: (
+        b("safe_happo").env.base_env.hard_starts.settings.timeouts == v
     ),
     "hard_start_capacity": lambda b, v: (
         b("safe_happo").env.base_env.hard_starts.settings.capacity == v

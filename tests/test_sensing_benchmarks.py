@@ -96,3 +96,28 @@ def test_collisions_by_start_heading_bins_the_rods_angle_to_the_strip(load_bench
     rows = [(r["trials"], r["collided"]) for r in by_heading(result)]
     # side by side (|cos| < 0.33): 90 and 80 degrees; diagonal: 55; in line: 0, 180, 10
     assert rows == [(2, 1), (1, 1), (3, 2)]
+
+
+def test_stalls_by_gap_bins_the_timed_out_trials_by_the_column_ahead(load_benchmark):
+    stalls = load_benchmark("forest_gap_response").stalls_by_gap
+    # two columns at x = 1 and 3: column 0's middle gap is 0.8 m free, column 1's 0.2 m
+    column = [[1.0, -0.6], [1.0, 0.6], [3.0, -0.3], [3.0, 0.3]]
+    layout = torch.tensor([column] * 5)
+    last_x = [2.0, 0.5, 4.0, 2.5, 2.0]  # trials 3 and 4 arrived and collided: not stalls
+    paths = torch.stack([torch.tensor([[-1.0, 0.0], [x, 0.0]]) for x in last_x])
+    result = SimpleNamespace(
+        obstacle_layout=layout,
+        payload_paths=paths,
+        scene_spec=SimpleNamespace(extras={"tree_radius": 0.2}),
+        outcomes=lambda: {
+            "collided": [False, False, False, False, True],
+            "arrived": [False, False, False, True, False],
+        },
+    )
+    rows = {r["gap_m"]: (r["stalled"], r["distance_m"]) for r in stalls(result)}
+    assert rows[(0.0, 0.6)] == (1, 1.0)  # trial 0 passed column 0, stopped 1 m before column 1
+    assert rows[(0.6, 0.9)] == (1, 0.5)  # trial 1 stopped 0.5 m before column 0
+    assert rows[None] == (1, None)  # trial 2 passed both columns and still ran out of time
+    assert rows[(0.9, 1.2)] == (0, None) and sum(s for s, _ in rows.values()) == 3
+    with pytest.raises(ValueError, match="forest"):
+        stalls(SimpleNamespace(obstacle_layout=None, payload_paths=paths))

@@ -34,6 +34,7 @@ def starts(k: int, x: float = -2.0, heading: float = 0.0) -> TensorDict:
         (dict(fraction=0.2, capacity=True), "capacity must be an integer >= 1"),
         (dict(fraction=0.2, clearance=-1.0), "clearance must be a finite number >= 0"),
         (dict(fraction=0.2, jitter_angle=math.nan), "jitter_angle must be a finite"),
+        (dict(fraction=0.2, timeouts=1), "timeouts must be True or False"),
     ],
 )
 def test_settings_reject_bad_values(kwargs, match):
@@ -119,6 +120,32 @@ def test_env_records_nothing_far_from_obstacles_and_keeps_the_uniform_draw():
     assert len(env.hard_starts) == 0
 
 
+@pytest.mark.parametrize("timeouts", [False, True])
+def test_env_records_episodes_that_ran_out_of_time_only_with_timeouts(timeouts):
+    # standing still at the start touches nothing: only the step limit makes it hard
+    settings = HardStartReplay(0.5, clearance=0.0, timeouts=timeouts)
+    env = TransportEnv("gate", num_envs=16, seed=3, max_steps=2, hard_starts=settings)
+    td = env.reset()
+    for _ in range(3):  # two steps to the limit, then the reset that records them
+        td["agents", "action"] = torch.zeros(16, 2, 3)
+        _, td = env.step_and_maybe_reset(td)
+    assert len(env.hard_starts) == (16 if timeouts else 0)
+
+
+def test_env_does_not_record_episodes_that_arrived_as_timeouts():
+    settings = HardStartReplay(0.5, clearance=0.0, timeouts=True)
+    # every start lies within 100 m of the destination: each episode arrives at its first step
+    env = TransportEnv(
+        "gate", num_envs=16, seed=3, max_steps=1, arrival_radius=100.0, hard_starts=settings
+    )
+    td = env.reset()
+    for _ in range(3):
+        td["agents", "action"] = torch.zeros(16, 2, 3)
+        out, td = env.step_and_maybe_reset(td)
+        assert out["next", "terminated"].all()
+    assert len(env.hard_starts) == 0
+
+
 def test_env_rejects_a_bad_hard_starts_argument():
     with pytest.raises(ValueError, match="hard_starts must be None or a HardStartReplay"):
         TransportEnv("gate", num_envs=2, hard_starts=0.25)
@@ -127,6 +154,8 @@ def test_env_rejects_a_bad_hard_starts_argument():
 def test_training_env_has_the_replay_and_the_config_checks_it():
     env = build_env(TrainConfig(num_envs=4, hard_start_fraction=0.25, hard_start_capacity=7))
     assert env.base_env.hard_starts.settings == HardStartReplay(0.25, capacity=7)
+    config = TrainConfig(num_envs=4, hard_start_fraction=0.25, hard_start_timeouts=True)
+    assert build_env(config).base_env.hard_starts.settings.timeouts
     assert build_env(TrainConfig(num_envs=4, hard_start_fraction=0.0)).base_env.hard_starts is None
     with pytest.raises(ValueError, match="--hard-start-fraction must be in"):
         TrainConfig(hard_start_fraction=1.0)

@@ -45,6 +45,10 @@ class HardStartReplay:
             centre, in m, which then stays in the scene's start region.
         jitter_angle: standard deviation of the noise added to a replayed payload
             heading and robot yaws, in rad, which then stay in the scene's ranges.
+        timeouts: an episode that reached the step limit without arriving is hard too.
+            In the forest the team stalls for the whole episode before a column whose
+            middle gap is narrow, never near a tree; without this those layouts are never
+            replayed.
 
     Examples:
         >>> HardStartReplay(0.25).capacity
@@ -60,6 +64,7 @@ class HardStartReplay:
     clearance: float = 0.1
     jitter_position: float = 0.05
     jitter_angle: float = 0.1
+    timeouts: bool = False
 
     def __post_init__(self):
         if not 0 <= self.fraction < 1:
@@ -71,6 +76,10 @@ class HardStartReplay:
         if self.capacity < 1:
             raise ValueError(
                 f"HardStartReplay: capacity must be an integer >= 1, got {self.capacity}"
+            )
+        if not isinstance(self.timeouts, bool):
+            raise ValueError(
+                f"HardStartReplay: timeouts must be True or False, got {self.timeouts!r}"
             )
         for name in ("clearance", "jitter_position", "jitter_angle"):
             value = getattr(self, name)

@@ -134,7 +134,8 @@ class TransportEnv(EnvBase):
     scene family, e.g. :func:`~torchrl_collab.envs.scenes.gate_family`, also the
     obstacles' sizes and headings and the destination, per env). With ``hard_starts``
     a share of the resets replays, jittered, the start (and layout) of an earlier episode
-    that touched an obstacle or passed near one (:mod:`~torchrl_collab.envs.starts`).
+    that touched an obstacle or passed near one, or (``timeouts``) ran out of time
+    (:mod:`~torchrl_collab.envs.starts`).
 
     Physics failures (a MuJoCo error or warning, or a non-finite state) in some
     simulations restore those simulations to their state before the step,
@@ -176,8 +177,9 @@ class TransportEnv(EnvBase):
         clearance_cutoff: the largest clearance reported, in m.
         hard_starts: a training-time curriculum,
             :class:`~torchrl_collab.envs.starts.HardStartReplay`: draw a share of the
-            resets from the starts of episodes that touched an obstacle or passed near one
-            (``None``: every start uniform).
+            resets from the starts of episodes that touched an obstacle or passed near one,
+            or with its ``timeouts`` reached the step limit without arriving (``None``:
+            every start uniform).
         layout_ramp: a training-time curriculum for a scene family,
             :class:`~torchrl_collab.envs.curriculum.LayoutRamp`: draw the layouts on the
             middle ``layout_ramp.spread(steps_taken)`` of the family's ranges (``None``:
@@ -799,6 +801,8 @@ class TransportEnv(EnvBase):
             if self._near > 0:
                 near = torch.minimum(robots_clear.min(-1).values, payload_clear) < self._near
                 hard = hard | near
+            if self.hard_starts.settings.timeouts:  # the step limit, not arrival, ended it
+                hard = hard | ((self._step_count[:, 0] >= self._max_steps) & ~arrived[:, 0])
             self._episode_hard |= hard
         if self.contact_positions:
             robots_xy = self._contact_xy[:, : 4 * n].reshape(B, n, 4, 2).clone()

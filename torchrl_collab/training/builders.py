@@ -97,6 +97,7 @@ def build_env(
             config.hard_start_fraction,
             capacity=config.hard_start_capacity,
             clearance=config.hard_start_clearance,
+            timeouts=config.hard_start_timeouts,
         )
     if config.layout_ramp_frames:
         # each env takes total_frames / num_envs steps, whatever share of them a worker holds

@@ -356,6 +356,13 @@ class TrainConfig:
     hard_start_capacity: int = field(
         default=1024, metadata={"help": "hard starts kept, the oldest dropped first"}
     )
+    hard_start_timeouts: bool = field(
+        default=False,
+        metadata={
+            "help": "with --hard-start-fraction: an episode that reached the step limit "
+            "without arriving is hard too (the forest's stalls before a narrow column)"
+        },
+    )
 
     # optimisation (HARL's defaults where they exist)
     actor_lr: float = 5e-4
