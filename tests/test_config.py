@@ -777,6 +777,7 @@ def test_the_corridor_family_widens_its_ranges_by_default():
     assert config.scene_defaults == {
         "rollout_steps": 100,
         "total_frames": 8_100_000,
+        "range_rays": 24,
         "layout_ramp_frames": 4_000_000,
     }
     off = parse_config(
@@ -787,6 +788,23 @@ def test_the_corridor_family_widens_its_ranges_by_default():
     assert gates.layout_ramp_frames == 0  # the gate family trains on its full ranges
     with pytest.raises(SystemExit):  # the error names the flag (argparse prints it)
         parse_config(["--layout-ramp-frames", "10"], description="", defaults=TrainConfig())
+
+
+def test_the_gate_family_trains_long_and_both_families_sense_their_obstacles():
+    gates = parse_config(["--randomise-scene"], description="", defaults=TrainConfig())
+    assert gates.scene_defaults == {
+        "rollout_steps": 100,
+        "total_frames": 8_100_000,
+        "range_rays": 24,
+    }
+    assert (gates.clearance_margin, gates.hard_start_fraction) == (0.1, 0.25)  # the gate's own
+    fixed = parse_config([], description="", defaults=TrainConfig())
+    assert fixed.scene_defaults == {} and fixed.range_rays == -1  # the gate: blind, 2.4M frames
+    assert fixed.total_frames == 2_400_000
+    blind = ["--randomise-scene", "--range-rays", "0", "--total-frames", "600000"]
+    config = parse_config(blind, description="", defaults=TrainConfig())
+    assert (config.range_rays, config.total_frames) == (0, 600_000)  # explicit flags win
+    assert config.scene_defaults == {"rollout_steps": 100}
 
 
 def test_the_corridor_trains_long_with_the_gates_margin_and_hard_starts():

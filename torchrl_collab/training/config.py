@@ -81,10 +81,16 @@ SCENE_DEFAULTS: dict[str, dict[str, object]] = {
 #: drawn over the whole ranges from the start, every early episode collided at the sharp
 #: corners, the multipliers climbed before any arrived, and the team learnt to stop in the
 #: first corridor (0 % arrival on every held-out variant, two runs); with the ramp it
-#: arrives (README, *Sensing policies on unseen gates*).
+#: arrives (README, *Sensing policies on unseen gates*). The gate family trains as the
+#: corridor does (``LONG_TRAINING``): on the gate's 2.4M frames of 25-step rollouts it left 0
+#: to 3 % of collisions on its variants (seeds 0 and 1), with the long rollouts and frames 0 %
+#: on every variant inside its ranges on both seeds. Both families sense their obstacles
+#: with 24 range finders, the number every family run was measured with: the fixed
+#: scenes' default is none, and a family it cannot see it can only memorise.
 FAMILY_DEFAULTS: dict[str, dict[str, object]] = {
     **{scene: {} for scene in SCENE_NAMES},
-    "corridor": {"layout_ramp_frames": 4_000_000},
+    "gate": {**LONG_TRAINING, "range_rays": 24},
+    "corridor": {"range_rays": 24, "layout_ramp_frames": 4_000_000},
 }
 
 
@@ -210,7 +216,8 @@ class TrainConfig:
         metadata={
             "help": "train on the scene's family: its dimensions drawn per env at every reset "
             "within the ranges below (gate: width, depth, offset; corridor: width, corner; "
-            "the forest redraws its trees in any case); pair it with --range-rays"
+            "the forest redraws its trees in any case); with 24 range finders unless "
+            "--range-rays says otherwise (FAMILY_DEFAULTS)"
         },
     )
     layout_ramp_frames: int = field(
