@@ -739,30 +739,19 @@ def test_the_forest_trains_with_its_rays_and_without_the_entropy_bonus():
     assert gate.entropy_coeff == TrainConfig().entropy_coeff == 0.01
 
 
-@pytest.mark.parametrize("scene", ["gate_narrow"])
-def test_the_other_scenes_keep_the_recipe_their_results_come_from(scene):
-    # the gate trains 2.4M frames of 25-step rollouts with a margin and hard-start replay; the
-    # README's rows of the narrow gate were trained with 100-step rollouts, 8.1M frames, no
-    # margin and uniform starts
-    config = parse_config(["--scene", scene], description="", defaults=TrainConfig())
-    assert (config.rollout_steps, config.total_frames, config.clearance_margin) == (
-        100,
-        8_100_000,
-        0.0,
-    )
-    assert config.hard_start_fraction == 0.0
+def test_the_gate_trains_short_and_a_scene_default_gives_way_to_a_flag():
     gate = parse_config([], description="", defaults=TrainConfig())
     assert (gate.rollout_steps, gate.total_frames, gate.clearance_margin) == (25, 2_400_000, 0.1)
     assert gate.hard_start_fraction == 0.25
     assert gate.clearance_weight == 5.0 and gate.scene_defaults == {}
     frames = parse_config(
-        ["--scene", scene, "--total-frames", "50"], description="", defaults=TrainConfig()
+        ["--scene", "gate_narrow", "--total-frames", "50"], description="", defaults=TrainConfig()
     )
     assert frames.total_frames == 50 and "total_frames" not in frames.scene_defaults
 
 
-@pytest.mark.parametrize("scene", ["corridor", "forest"])
-def test_the_corridor_and_forest_train_long_with_the_gates_margin_and_hard_starts(scene):
+@pytest.mark.parametrize("scene", ["gate_narrow", "corridor", "forest"])
+def test_the_other_scenes_train_long_with_the_gates_margin_and_hard_starts(scene):
     config = parse_config(["--scene", scene], description="", defaults=TrainConfig())
     assert (config.rollout_steps, config.total_frames) == (100, 8_100_000)
     assert (config.clearance_margin, config.clearance_weight) == (0.1, 5.0)

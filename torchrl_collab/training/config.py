@@ -40,23 +40,13 @@ ROBOT_NAMES = ROBOTS
 TRACKINGS = ("ideal", "legged")
 TEAM_NAMES = tuple(TEAMS)
 
-#: The recipe the narrow gate was trained and measured with (README, *Beyond the gate*):
-#: 100-step rollouts, 8.1M frames, no clearance margin, uniform starts. The gate's defaults
-#: moved to 25-step rollouts, 2.4M frames, a margin weighed like a contact and a quarter of
-#: the resets replaying hard starts (README, *the time to solve* and *Hard starts*); the
-#: narrow gate keeps the recipe its results come from until it is rerun.
-LONG_ROLLOUTS: dict[str, object] = {
-    "rollout_steps": 100,
-    "total_frames": 8_100_000,
-    "clearance_margin": 0.0,
-    "hard_start_fraction": 0.0,
-}
-
-#: The long rollouts and frames with the gate's margin and hard-start replay: the corridor's
-#: and the forest's recipe since 2026-12-24. Without them the corridor's seed 0 touched the
+#: The long rollouts and frames with the gate's margin and hard-start replay: the recipe of
+#: every scene but the gate since 2026-12-24. Without them the corridor's seed 0 touched the
 #: entrance's lower corner in 1 to 3 % of its trials, with them 0 % on seeds 0 and 1; the
 #: forest fell from 11 and 15 % collisions with the replay alone (seeds 0 and 1) and 9 % with
-#: the margin alone (seed 0) to 4 % with both on both seeds (README, *Beyond the gate*).
+#: the margin alone (seed 0) to 4 % with both on both seeds; the narrow gate, rerun on its
+#: old recipe (no margin, uniform starts), touched in 2 % (seed 0) and on the gate's short
+#: one in 1 and 0 %, with these 0 % on seeds 0 and 1 (README, *Beyond the gate*).
 LONG_TRAINING: dict[str, object] = {"rollout_steps": 100, "total_frames": 8_100_000}
 
 #: Settings of each scene that differ from the recipes' defaults, applied by
@@ -70,7 +60,7 @@ LONG_TRAINING: dict[str, object] = {"rollout_steps": 100, "total_frames": 8_100_
 #: evaluation's collisions fell from 20 % to 13 % at the same 8.1M frames.
 SCENE_DEFAULTS: dict[str, dict[str, object]] = {
     **{scene: {} for scene in SCENE_NAMES},
-    "gate_narrow": dict(LONG_ROLLOUTS),
+    "gate_narrow": dict(LONG_TRAINING),
     "corridor": dict(LONG_TRAINING),
     "forest": {**LONG_TRAINING, "range_rays": 24, "entropy_coeff": 0.0},
 }
@@ -114,9 +104,8 @@ class TrainConfig:
     obstacle costs as much as one contact point), which the evaluation does not
     count; and a quarter of the training resets replay the starts of episodes that
     came within 0.1 m of an obstacle (``hard_start_fraction``), where the evaluation's
-    starts are uniform. The narrow gate keeps its recipe (:data:`LONG_ROLLOUTS`); the
-    corridor and the forest train their long rollouts and frames with the margin and the
-    replay (:data:`LONG_TRAINING`).
+    starts are uniform. The narrow gate, the corridor and the forest train long rollouts
+    and frames with the margin and the replay (:data:`LONG_TRAINING`).
     """
 
     method: str = field(default="safe_happo", metadata={"cli": False})
