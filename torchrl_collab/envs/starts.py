@@ -47,8 +47,9 @@ class HardStartReplay:
             heading and robot yaws, in rad, which then stay in the scene's ranges.
         timeouts: an episode that reached the step limit without arriving is hard too.
             In the forest the team stalls for the whole episode before a column whose
-            middle gap is narrow, never near a tree; without this those layouts are never
-            replayed.
+            middle gap is narrow, never near a tree, so without this those layouts are
+            never replayed (replaying them did not remove the stalls: README, *Where the
+            forest's timed-out trials stop*).
 
     Examples:
         >>> HardStartReplay(0.25).capacity
