@@ -31,8 +31,9 @@ written is an error before the evaluation runs.
 
 Prints the row (collision %, arrival %, straightness, time s) and writes it as
 JSON with the keys ``collision_rate``, ``arrival_rate``, ``straightness``,
-``time_s``, ``trials``, ``scene``, ``robot`` and ``fell_rate`` (a ``fell %`` column is
-printed for a legged team). ``--clearance`` adds ``closest_approach``: quantiles of each
+``time_s``, ``trials``, ``scene``, ``robot``, ``fell_rate`` (a ``fell %`` column is
+printed for a legged team) and ``opposing_rate`` (% of control steps with the robots'
+commands opposed along the link, the paper's ``c_m``). ``--clearance`` adds ``closest_approach``: quantiles of each
 trial's smallest distance from the team to an obstacle, a safety margin that the
 collision rate cannot show.
 """

@@ -48,6 +48,26 @@ def test_in_line_team_driving_straight_arrives_without_collision():
     assert torch.equal(result.payload_paths[:, -1], result.payload_paths[:, -2])
 
 
+def fight(td):
+    """Robot 0 drives ahead and robot 1 back: opposite commands along an in-line team's link."""
+    action = torch.zeros(*td.batch_size, 2, 3)
+    action[..., 0, 0], action[..., 1, 0] = 1.0, -1.0
+    return td.set(("agents", "action"), action)
+
+
+def test_opposing_rate_counts_the_steps_with_opposite_commands_along_the_link():
+    # in line along x, robots facing +x: forward commands agree along the link, a fight never
+    # does; side by side (link along y) the forward commands have no component along the link
+    assert evaluate(forward, scene=_fixed_gate(0.0), trials=2, seed=0).opposing_rate == 0.0
+    fighting = evaluate(fight, scene=_fixed_gate(0.0), trials=2, seed=0)
+    assert fighting.opposing_rate == 100.0 and fighting.row()["opposing_rate"] == 100.0
+    assert evaluate(still, trials=2, seed=0).opposing_rate == 0.0
+    # whatever weight the evaluation env gives c_m, the indicator is counted
+    unpriced = {"weights": {"opposing_command": 0.0}}
+    zero_weight = evaluate(fight, scene=_fixed_gate(0.0), trials=2, seed=0, env_kwargs=unpriced)
+    assert zero_weight.opposing_rate == 100.0
+
+
 def test_side_by_side_team_collides_and_never_succeeds():
     result = evaluate(forward, scene=_fixed_gate(math.pi / 2), trials=2, seed=0)
     assert result.collision_rate == 100.0 and result.arrival_rate == 0.0
@@ -72,6 +92,7 @@ def test_row_json_has_the_table_keys(tmp_path):
         "scene",
         "reached_rate",
         "fell_rate",
+        "opposing_rate",
         "robot",
         "eval_seed",
         "outcomes",

@@ -1,5 +1,6 @@
 """benchmarks/forest_gap_response.py and benchmarks/range_finders.py: their formulas, tiny runs."""
 
+import json
 from types import SimpleNamespace
 
 import pytest
@@ -121,3 +122,62 @@ def test_stalls_by_gap_bins_the_timed_out_trials_by_the_column_ahead(load_benchm
     assert rows[(0.9, 1.2)] == (0, None) and sum(s for s, _ in rows.values()) == 3
     with pytest.raises(ValueError, match="forest"):
         stalls(SimpleNamespace(obstacle_layout=None, payload_paths=paths))
+
+
+def _in_line_rollout(steps: int, command_x: torch.Tensor, move: torch.Tensor):
+    """An in-line team (link along x) for ``steps`` steps: commands ``[steps, 2]`` along x
+    (one per robot; unit speed across), moving by ``move`` ``[steps, 2]`` each step."""
+    from tensordict import TensorDict
+
+    start = torch.tensor([[0.0, 0.0], [1.2, 0.0]]).expand(steps, 2, 2)
+    command = torch.stack([command_x, torch.ones(steps, 2)], -1)  # [steps, 2 robots, 2]
+    return TensorDict(
+        {
+            ("agents", "position"): start,
+            ("next", "agents", "position"): start + move[:, None],
+            ("next", "agents", "linear_command"): command,
+        },
+        [steps],
+    )
+
+
+def test_opposing_by_motion_is_a_coin_flip_across_the_link_and_quiet_along_it(load_benchmark):
+    bench = load_benchmark("opposing_by_motion")
+    generator = torch.Generator().manual_seed(0)
+    n = 4000
+    noise = 0.3 * torch.randn(n, 2, generator=generator)
+    # sidestepping: zero mean along the link, so the noise's signs disagree half the time
+    across = bench.opposing_by_motion(
+        _in_line_rollout(n, noise, torch.tensor([0.0, 0.1]).expand(n, 2))
+    )
+    assert across["bins"][0]["steps"] == n and across["bins"][0]["range"] == [0.0, 0.25]
+    assert across["bins"][0]["rate"] == pytest.approx(0.5, abs=0.03)
+    assert all(b["steps"] == 0 and b["rate"] is None for b in across["bins"][1:])
+    # driving ahead at 1 m/s: the same noise cannot flip the sign of either command
+    along = bench.opposing_by_motion(
+        _in_line_rollout(n, 1.0 + noise.clamp(-0.9, 0.9), torch.tensor([0.1, 0.0]).expand(n, 2))
+    )
+    assert along["bins"][-1]["steps"] == n and along["bins"][-1]["rate"] == 0.0
+    # standing still is binned apart, with its own rate
+    still = bench.opposing_by_motion(_in_line_rollout(n, noise, torch.zeros(n, 2)))
+    assert still["still"]["steps"] == n and still["still"]["share"] == 1.0
+    assert still["rate"] == pytest.approx(0.5, abs=0.03)
+    with pytest.raises(ValueError, match="edges must increase"):
+        bench.opposing_by_motion(_in_line_rollout(2, noise[:2], torch.zeros(2, 2)), edges=(0, 0))
+
+
+def test_opposing_by_motion_runs_on_a_checkpoint(tmp_path, capsys, load_recipe, load_benchmark):
+    run = tmp_path / "run"
+    tiny = "--num-envs 4 --rollout-steps 25 --total-frames 100 --eval-trials 1 --no-progress"
+    tiny += " --hidden 16 16 --epochs 1 --minibatches 1"
+    load_recipe("gate_happo").main(tiny.split() + ["--run-dir", str(run)])
+    out = tmp_path / "cm.json"
+    bench = load_benchmark("opposing_by_motion")
+    args = ["--checkpoint", str(run / "checkpoint.pt"), "--envs", "3", "--steps", "5"]
+    result = bench.main(args + ["--json", str(out)])
+    assert sum(b["steps"] for b in result["bins"]) + result["still"]["steps"] == 15
+    assert result["mode"] == "stochastic" and json.loads(out.read_text())["envs"] == 3
+    assert "| still |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        bench.main(args[:2] + ["--envs", "0"])
+    assert "--envs must be >= 1" in capsys.readouterr().err

@@ -16,6 +16,11 @@ action (its mean). Definitions, following Section V-C of the paper:
   trial that does not reach it, averaged over all trials.
 - ``fell_rate`` (legged teams): % of trials that ended because a robot fell; such
   a trial does not arrive.
+- ``opposing_rate``: % of the trials' control steps (each up to its episode's end) in
+  which the robots' commands along the link had opposite signs, the paper's ``c_m``
+  indicator (:class:`~torchrl_collab.envs.transforms.OpposingCommandCost`, counted
+  whatever weight training gave it), so a policy trained without ``c_m`` shows whether
+  its robots fight along the payload.
 
 Per trial (:meth:`EvaluationResult.outcomes`, saved in the JSON row under
 ``"outcomes"`` by :meth:`EvaluationResult.save` and by the recipes' ``summary.json``):
@@ -44,6 +49,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_collab.contact_atlas import ContactAtlas
 from torchrl_collab.envs import make_env
 from torchrl_collab.envs.scenes import ObstacleGeometry, TransportScene
+from torchrl_collab.envs.transforms import OpposingCommandCost
 
 
 @dataclass
@@ -83,11 +89,12 @@ class EvaluationResult:
     scene_spec: TransportScene | None = field(default=None, repr=False)
     seed: int | None = None
     closest_approach: torch.Tensor | None = field(default=None, repr=False)
+    opposing_rate: float = float("nan")
 
     def row(self) -> dict:
         """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
-        ``trials``, ``scene``, ``robot``, ``fell_rate`` (and ``reached_rate``: arrivals,
-        collided or not), and ``eval_seed``, the seed of the initial positions; with the
+        ``trials``, ``scene``, ``robot``, ``fell_rate``, ``opposing_rate`` (and
+        ``reached_rate``: arrivals, collided or not), and ``eval_seed``, the seed of the initial positions; with the
         closest approaches measured, also their :meth:`approach_summary` under
         ``closest_approach``."""
         keys = (
@@ -97,6 +104,7 @@ class EvaluationResult:
             "time_s",
             "reached_rate",
             "fell_rate",
+            "opposing_rate",
             "trials",
             "scene",
             "robot",
@@ -272,6 +280,9 @@ def evaluate(
     time_s = episode["duration_s"].squeeze(-1)
     steps = torch.arange(done.shape[1])
     after_end = steps[None, :] > first[:, None]
+    # c_m's indicator (weight 1, whatever the env's) at every step of each trial's first episode
+    opposing = OpposingCommandCost(1.0).term(rollout, nxt).squeeze(-1) > 0
+    opposing_rate = opposing.masked_fill(after_end, False).sum() / (first + 1).sum()
 
     closest = None
     if clearance:  # the start's clearance, then each step's up to the episode's end
@@ -299,6 +310,7 @@ def evaluate(
         time_s=time_s.mean().item(),
         reached_rate=100.0 * reached.float().mean().item(),
         fell_rate=100.0 * fell.float().mean().item(),
+        opposing_rate=100.0 * opposing_rate.item(),
         robot=robot,
         collided=collided,
         arrived=success,
