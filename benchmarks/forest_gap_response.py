@@ -15,7 +15,10 @@ many of them the team touched one of that column's trees (``by_gap``). A policy 
 only ever threads the middle gap collides where that gap is narrower than the team.
 And it splits the collided trials by the rod's heading at the start (``by_start_heading``:
 side by side, diagonal, in line), and the trials that ran out of time by the middle gap of
-the column they stopped before (``stalls_by_gap``).
+the column they stopped before (``stalls_by_gap``). ``opposing_by_outcome`` gives the
+mean share of control steps in which the robots' commands opposed along the link (the
+paper's ``c_m``) over the trials that arrived, collided and ran out of time: a team that
+stalls in a tug of war along the rod shows it there.
 
 Usage::
 
@@ -170,6 +173,29 @@ def stalls_by_gap(result, edges: tuple[float, ...] = GAP_EDGES) -> list[dict]:
     return rows
 
 
+def opposing_by_outcome(result) -> dict[str, float | None]:
+    """Mean ``opposing_share`` (steps with ``c_m``'s indicator up, per trial) over the trials
+    that ``arrived``, ``collided`` and ``stalled`` (neither: they ran out of time); ``None``
+    for an outcome no trial had.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> result = SimpleNamespace(outcomes=lambda: {"collided": [False, True, False],
+        ...     "arrived": [True, False, False], "opposing_share": [0.1, 0.2, 0.8]})
+        >>> opposing_by_outcome(result)
+        {'arrived': 0.1, 'collided': 0.2, 'stalled': 0.8}
+    """
+    outcome = result.outcomes()
+    share = torch.tensor(outcome["opposing_share"], dtype=torch.float64)
+    collided = torch.tensor(outcome["collided"], dtype=torch.bool)
+    arrived = torch.tensor(outcome["arrived"], dtype=torch.bool)
+    groups = {"arrived": arrived, "collided": collided, "stalled": ~arrived & ~collided}
+    return {
+        name: round(share[mask].mean().item(), 4) if mask.any() else None
+        for name, mask in groups.items()
+    }
+
+
 def collisions_by_start_heading(result, edges: tuple[float, ...] = (0.0, 0.33, 0.66, 1.0)):
     """Trials and collided trials per bin of ``|cos|`` of the rod's start heading (robot 0
     to robot 1): near 0 the team starts side by side, near 1 in line along the strip.
@@ -231,12 +257,14 @@ def main(argv=None) -> dict:
     by_gap = contacts_by_gap(result)
     by_heading = collisions_by_start_heading(result)
     stalls = stalls_by_gap(result)
+    opposing = opposing_by_outcome(result)
     row = {
         **result.row(),
         **gap_response(result),
         "by_gap": by_gap,
         "by_start_heading": by_heading,
         "stalls_by_gap": stalls,
+        "opposing_by_outcome": opposing,
         "checkpoint": args.checkpoint,
     }
     print(result.markdown(config.method))
@@ -258,6 +286,7 @@ def main(argv=None) -> dict:
             low, high = r["gap_m"]
             shown = f"{low:g}-{high:g}" if high is not None else f">= {low:g}"
         print(f"| {shown} | {r['stalled']} | {r['distance_m']} |")
+    print("share of steps with opposed commands (c_m), by outcome:", opposing)
     print(json.dumps(row))
     if args.json:
         Path(args.json).write_text(json.dumps(row, indent=1))

@@ -61,6 +61,7 @@ def test_opposing_rate_counts_the_steps_with_opposite_commands_along_the_link():
     assert evaluate(forward, scene=_fixed_gate(0.0), trials=2, seed=0).opposing_rate == 0.0
     fighting = evaluate(fight, scene=_fixed_gate(0.0), trials=2, seed=0)
     assert fighting.opposing_rate == 100.0 and fighting.row()["opposing_rate"] == 100.0
+    assert fighting.outcomes()["opposing_share"] == [1.0, 1.0]
     assert evaluate(still, trials=2, seed=0).opposing_rate == 0.0
     # whatever weight the evaluation env gives c_m, the indicator is counted
     unpriced = {"weights": {"opposing_command": 0.0}}
@@ -101,7 +102,7 @@ def test_row_json_has_the_table_keys(tmp_path):
     assert row["robot"] == "planar" and row["fell_rate"] == 0.0 and row["eval_seed"] == 1
     # per trial, batched from the result's tensors; the aggregates follow from them
     outcomes = row["outcomes"]
-    assert set(outcomes) == {"collided", "arrived", "straightness", "time_s"}
+    assert set(outcomes) == {"collided", "arrived", "straightness", "time_s", "opposing_share"}
     assert outcomes["arrived"] == [False] * 3 and outcomes["time_s"] == [35.0] * 3
     assert "outcomes" not in result.row()  # the printed row stays short
 

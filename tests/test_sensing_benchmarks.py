@@ -181,3 +181,16 @@ def test_opposing_by_motion_runs_on_a_checkpoint(tmp_path, capsys, load_recipe, 
     with pytest.raises(SystemExit):
         bench.main(args[:2] + ["--envs", "0"])
     assert "--envs must be >= 1" in capsys.readouterr().err
+
+
+def test_opposing_by_outcome_averages_each_outcomes_trials(load_benchmark):
+    by_outcome = load_benchmark("forest_gap_response").opposing_by_outcome
+    outcomes = {
+        "collided": [False, True, False, False],
+        "arrived": [True, False, False, True],
+        "opposing_share": [0.1, 0.2, 0.8, 0.3],
+    }
+    result = SimpleNamespace(outcomes=lambda: outcomes)
+    assert by_outcome(result) == pytest.approx({"arrived": 0.2, "collided": 0.2, "stalled": 0.8})
+    outcomes["collided"] = [False, True, True, False]  # the stalled trial collided after all
+    assert by_outcome(result)["stalled"] is None

@@ -90,6 +90,7 @@ class EvaluationResult:
     seed: int | None = None
     closest_approach: torch.Tensor | None = field(default=None, repr=False)
     opposing_rate: float = float("nan")
+    trial_opposing: torch.Tensor | None = field(default=None, repr=False)
 
     def row(self) -> dict:
         """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
@@ -151,7 +152,9 @@ class EvaluationResult:
     def outcomes(self) -> dict[str, list]:
         """What each trial did, as JSON lists in trial order: ``collided`` and ``arrived``
         (bools; ``arrived`` is the success of :attr:`arrival_rate`), ``straightness`` and
-        ``time_s`` (floats, 4 decimals; ``straightness`` of every trial, arrived or not).
+        ``time_s`` (floats, 4 decimals; ``straightness`` of every trial, arrived or not), and
+        where measured ``opposing_share`` (the share of the trial's steps with ``c_m``'s
+        indicator up, as :attr:`opposing_rate` counts them) and ``closest_approach_m``.
 
         The aggregates follow from them: ``collision_rate = 100 mean(collided)``,
         ``arrival_rate = 100 mean(arrived)``, ``time_s = mean(time_s)`` and
@@ -181,6 +184,8 @@ class EvaluationResult:
             "straightness": rounded(self.trial_straightness),
             "time_s": rounded(self.trial_time_s),
         }
+        if self.trial_opposing is not None:
+            out["opposing_share"] = rounded(self.trial_opposing)
         if self.closest_approach is not None:
             out["closest_approach_m"] = rounded(self.closest_approach)
         return out
@@ -282,7 +287,7 @@ def evaluate(
     after_end = steps[None, :] > first[:, None]
     # c_m's indicator (weight 1, whatever the env's) at every step of each trial's first episode
     opposing = OpposingCommandCost(1.0).term(rollout, nxt).squeeze(-1) > 0
-    opposing_rate = opposing.masked_fill(after_end, False).sum() / (first + 1).sum()
+    opposing = opposing.masked_fill(after_end, False).sum(-1)  # [trials]: steps with c_m
 
     closest = None
     if clearance:  # the start's clearance, then each step's up to the episode's end
@@ -310,7 +315,8 @@ def evaluate(
         time_s=time_s.mean().item(),
         reached_rate=100.0 * reached.float().mean().item(),
         fell_rate=100.0 * fell.float().mean().item(),
-        opposing_rate=100.0 * opposing_rate.item(),
+        opposing_rate=100.0 * (opposing.sum() / (first + 1).sum()).item(),
+        trial_opposing=opposing / (first + 1),
         robot=robot,
         collided=collided,
         arrived=success,
