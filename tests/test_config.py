@@ -132,6 +132,7 @@ NON_DEFAULT = dict(
     tracking="legged",
     team="hetero",
     range_rays=4,
+    range_frame="world",
     randomise_scene=True,
     layout_ramp_frames=30,
     corridor_width_range=(1.2, 1.4),
@@ -535,6 +536,10 @@ CHECKS = {
     "range_rays": lambda b, v: (
         b("safe_happo").env.base_env.range_rays == v
         and b("safe_happo").recorded["evaluate"]["env_kwargs"]["range_rays"] == v
+    ),
+    "range_frame": lambda b, v: (
+        b("safe_happo").env.base_env.range_frame == v
+        and b("safe_happo").recorded["evaluate"]["env_kwargs"]["range_frame"] == v
     ),
     "randomise_scene": lambda b, v: b("safe_happo").env.base_env.scene.name == "corridor_family",
     "layout_ramp_frames": lambda b, v: (  # in control steps of each env; training only

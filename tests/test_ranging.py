@@ -87,8 +87,9 @@ def test_bad_arguments_name_themselves(kwargs, match):
         PlanarRangeFinders(obstacles=_obstacles(("box", (0, 0), (1, 1), 0.0)), **kwargs)
 
 
-def _mujoco_ranges(env, k: int) -> torch.Tensor:
-    """Env ``k``'s readings cast by MuJoCo itself (``mj_ray``, as its rangefinder sensor does)."""
+def _mujoco_ranges(env, k: int, world: bool = False) -> torch.Tensor:
+    """Env ``k``'s readings cast by MuJoCo itself (``mj_ray``, as its rangefinder sensor does);
+    with ``world``, ray 0 along the world's +x instead of the robot's heading."""
     model = env.mj_model
     saved = {}
     for field in ("geom_pos", "geom_size", "geom_quat", "geom_rbound", "geom_aabb"):
@@ -109,7 +110,7 @@ def _mujoco_ranges(env, k: int) -> torch.Tensor:
                 0,
                 env.team_model.range_height,
             ]
-            heading = math.atan2(data.xmat[body][3], data.xmat[body][0])
+            heading = 0.0 if world else math.atan2(data.xmat[body][3], data.xmat[body][0])
             for r in range(env.range_rays):
                 angle = heading + 2 * math.pi * r / env.range_rays
                 direction = np.array([math.cos(angle), math.sin(angle), 0.0])
@@ -140,3 +141,21 @@ def test_readings_match_mujoco_rays_on_every_scene(scene):
         torch.testing.assert_close(
             reset["agents", "ranges"][k], _mujoco_ranges(env, k), atol=1e-4, rtol=0
         )
+
+
+def test_world_frame_rays_point_along_the_world_axes_whichever_way_the_robots_face():
+    env = TransportEnv(
+        "forest", num_envs=2, seed=3, range_rays=8, num_threads=1, range_frame="world"
+    )
+    td = env.reset()
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(3):  # turning at random: the robots' headings move, ray 0 does not
+        action = torch.rand(2, 2, 3, generator=generator) * 2 - 1
+        td = env.step(td.set(("agents", "action"), action))["next"]
+    assert (td["agents", "yaw"].abs() > 0.05).any()
+    for k in range(2):
+        world = _mujoco_ranges(env, k, world=True)
+        torch.testing.assert_close(td["agents", "ranges"][k], world, atol=1e-4, rtol=0)
+        assert not torch.allclose(world, _mujoco_ranges(env, k), atol=1e-3)
+    with pytest.raises(ValueError, match=r"range_frame must be one of \['body', 'world'\]"):
+        TransportEnv("forest", num_envs=1, range_frame="robot")

@@ -44,6 +44,10 @@ from torchrl_collab.threads import torch_threads
 #: Robot choices: ``"planar"`` velocity bases, or ``"go2"`` quadrupeds on legs.
 ROBOTS = ("planar", "go2")
 
+#: Frames the range finders' rays are laid out in: from the robot's heading, or from the
+#: world's +x (the same ray then looks the same way whichever way its robot faces).
+RANGE_FRAMES = ("body", "world")
+
 #: Features of one robot's observation block, in order (``F = 15 + range_rays``).
 ROBOT_FEATURES = (
     "destination_x",
@@ -98,7 +102,8 @@ class TransportEnv(EnvBase):
       Positions and velocities are in the world frame, in m and m/s.
     - With ``range_rays = R > 0``: ``("agents", "ranges")`` ``[B, n, R]``, the range
       finders' readings in m, in ``[0, range_cutoff]`` (``range_cutoff`` when nothing
-      is in reach), ray ``r`` at ``2 pi r / R`` from the robot's heading (counter-clockwise),
+      is in reach), ray ``r`` at ``2 pi r / R`` from the robot's heading (counter-clockwise;
+      from the world's +x with ``range_frame="world"``),
       horizontal, cast against the obstacles once per step
       (:class:`~torchrl_collab.envs.ranging.PlanarRangeFinders`): the same values as in
       the observation blocks.
@@ -167,6 +172,11 @@ class TransportEnv(EnvBase):
         arrival_radius: the paper's ``b``, in m.
         range_rays: range finders per robot (``None``: the scene's default).
         range_cutoff: range finders' maximum distance, in m.
+        range_frame: where ray 0 points, one of :data:`RANGE_FRAMES`: ``"body"``, the
+            robot's heading (the rays turn with the robot), or ``"world"``, the world's +x
+            (a robot's platform turns freely, so with body-frame rays a robot facing back
+            sees the way ahead on its rear rays; world-frame rays show a scene the same
+            way to every robot, whatever its heading).
         contact_positions: also report where each collision point touched (one more
             contact sensor per point, ``data="pos"``, read from the recorded substeps).
         clearance: also report each robot's and the payload's distance to the nearest
@@ -220,6 +230,7 @@ class TransportEnv(EnvBase):
         arrival_radius: float = 0.5,
         range_rays: int | None = None,
         range_cutoff: float = 3.0,
+        range_frame: str = "body",
         contact_positions: bool = False,
         clearance: bool = False,
         clearance_cutoff: float = 1.0,
@@ -257,6 +268,10 @@ class TransportEnv(EnvBase):
             raise ValueError(f"range_rays must be >= 0, got {range_rays}")
         if not range_cutoff > 0:
             raise ValueError(f"range_cutoff must be > 0, got {range_cutoff}")
+        if range_frame not in RANGE_FRAMES:
+            raise ValueError(
+                f"range_frame must be one of {list(RANGE_FRAMES)}, got {range_frame!r}"
+            )
         if not clearance_cutoff > 0:
             raise ValueError(f"clearance_cutoff must be > 0, got {clearance_cutoff}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
@@ -266,7 +281,7 @@ class TransportEnv(EnvBase):
         self.control_dt = control_dt
         self.frame_skip = frame_skip
         self.arrival_radius = arrival_radius
-        self.range_cutoff = range_cutoff
+        self.range_cutoff, self.range_frame = range_cutoff, range_frame
         self.contact_positions = bool(contact_positions)
         self.report_clearance, self.clearance_cutoff = bool(clearance), float(clearance_cutoff)
         if hard_starts is not None and not isinstance(hard_starts, HardStartReplay):
@@ -729,8 +744,11 @@ class TransportEnv(EnvBase):
         if self.range_rays:
             # after a step every robot has moved; after a reset only the reset ones have
             ids = slice(None) if reset_ids is None else reset_ids
+            heading = yaw[ids].squeeze(-1)
+            if self.range_frame == "world":
+                heading = torch.zeros_like(heading)
             self._ranges[ids] = self.range_finders(
-                position[ids], yaw[ids].squeeze(-1), envs=None if reset_ids is None else ids
+                position[ids], heading, envs=None if reset_ids is None else ids
             )
             ranges = self._ranges.clone()
             parts.append(ranges)

@@ -147,7 +147,11 @@ class TransportEnvAdapter(EnvAdapter):
             trials=config.eval_trials,
             seed=config.evaluation_seed,
             robot=config.robot,
-            env_kwargs={"team": self.base_env.team, "range_rays": self.base_env.range_rays},
+            env_kwargs={
+                "team": self.base_env.team,
+                "range_rays": self.base_env.range_rays,
+                "range_frame": self.base_env.range_frame,
+            },
         )
 
     def plot_evaluation(self, result, path: Path) -> None:

@@ -28,7 +28,7 @@ import torch
 from torchrl_collab.allocation.acquisition import ACQUISITIONS
 from torchrl_collab.envs.scenes import SCENES, corridor_family, gate_family
 from torchrl_collab.envs.team import TEAMS
-from torchrl_collab.envs.transport import ROBOTS
+from torchrl_collab.envs.transport import RANGE_FRAMES, ROBOTS
 from torchrl_collab.objectives.sequential import BUDGET_HORIZONS
 
 METHODS = ("safe_happo", "uca", "happo", "mappo", "macpo")
@@ -198,6 +198,13 @@ class TrainConfig:
         metadata={
             "help": "range finders per robot, appended to each robot's observation "
             "(-1: the scene's default, 24 in the forest and none elsewhere)"
+        },
+    )
+    range_frame: str = field(
+        default="body",
+        metadata={
+            "help": "where each robot's ray 0 points: 'body', its heading (the rays turn with "
+            "the robot), or 'world', the world's +x (every robot sees the scene the same way)"
         },
     )
     randomise_scene: bool = field(
@@ -396,6 +403,7 @@ class TrainConfig:
             "scene": SCENE_NAMES,
             "robot": ROBOT_NAMES,
             "tracking": TRACKINGS,
+            "range_frame": RANGE_FRAMES,
             "team": TEAM_NAMES,
             "collector_backend": COLLECTOR_BACKENDS,
         }
