@@ -15,7 +15,9 @@ many of them the team touched one of that column's trees (``by_gap``). A policy 
 only ever threads the middle gap collides where that gap is narrower than the team.
 And it splits the collided trials by the rod's heading at the start (``by_start_heading``:
 side by side, diagonal, in line), and the trials that ran out of time by the middle gap of
-the column they stopped before (``stalls_by_gap``). ``opposing_by_outcome`` gives the
+the column they stopped before (``stalls_by_gap``); and, for the columns whose middle
+gap is under 0.6 m free, whether the team went through the middle, through a side gap
+or stopped before them (``narrow_column_passes``). ``opposing_by_outcome`` gives the
 mean share of control steps in which the robots' commands opposed along the link (the
 paper's ``c_m``) over the trials that arrived, collided and ran out of time: a team that
 stalls in a tug of war along the rod shows it there.
@@ -35,6 +37,7 @@ from pathlib import Path
 import torch
 
 from torchrl_collab.envs import make_team
+from torchrl_collab.envs.scenes import NARROW_GAP
 from torchrl_collab.evaluation import EvaluationResult, evaluate
 from torchrl_collab.training import load_checkpoint_policy, sensing_kwargs
 
@@ -173,6 +176,43 @@ def stalls_by_gap(result, edges: tuple[float, ...] = GAP_EDGES) -> list[dict]:
     return rows
 
 
+def narrow_column_passes(result, narrow: float = NARROW_GAP) -> dict[str, int]:
+    """How the team met each column whose middle gap is under ``narrow`` m free (a side
+    gap is then over 1 m wide): ``middle`` (its payload crossed the column's x between
+    the two trees), ``side`` (beside one of them) or ``stopped`` (never reached the
+    column's x); ``*_collided`` counts those of each kind whose trial collided.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> layout = torch.tensor([[[1.0, -0.3], [1.0, 0.3]]] * 3)  # a 0.2 m middle gap
+        >>> paths = torch.tensor([[[0.0, 0.0], [2.0, 0.0]], [[0.0, 0.0], [2.0, 1.0]],
+        ...                       [[0.0, 0.0], [0.5, 0.0]]])
+        >>> result = SimpleNamespace(obstacle_layout=layout, payload_paths=paths,
+        ...     scene_spec=SimpleNamespace(extras={"tree_radius": 0.2}),
+        ...     outcomes=lambda: {"collided": [True, False, False]})
+        >>> narrow_column_passes(result)
+        {'middle': 1, 'side': 1, 'stopped': 1, 'middle_collided': 1, 'side_collided': 0, 'stopped_collided': 0}
+    """
+    layout, paths = result.obstacle_layout, result.payload_paths  # [T, 2 C, 2], [T, S, 2]
+    if layout is None or layout.shape[1] % 2:
+        raise ValueError("narrow_column_passes needs a forest evaluation (trees in columns of two)")
+    collided = torch.tensor(result.outcomes()["collided"], dtype=torch.bool)
+    radius = result.scene_spec.extras["tree_radius"]
+    lower, upper = layout[:, 0::2], layout[:, 1::2]  # [T, C, 2]
+    is_narrow = upper[..., 1] - lower[..., 1] - 2 * radius < narrow  # [T, C]
+    past = paths[:, None, :, 0] >= lower[..., :1]  # [T, C, S]: reached the column's x
+    reached = past.any(-1)
+    first = past.float().argmax(-1)  # [T, C]
+    y = paths[..., 1].gather(1, first)  # [T, C]: the payload's y where it reached it
+    between = (lower[..., 1] < y) & (y < upper[..., 1])
+    kinds = {"middle": reached & between, "side": reached & ~between, "stopped": ~reached}
+    counts = {k: int((is_narrow & m).sum()) for k, m in kinds.items()}
+    hit = is_narrow & collided[:, None]
+    counts.update({f"{k}_collided": int((hit & m).sum()) for k, m in kinds.items()})
+    return counts
+
+
 def opposing_by_outcome(result) -> dict[str, float | None]:
     """Mean ``opposing_share`` (steps with ``c_m``'s indicator up, per trial) over the trials
     that ``arrived``, ``collided`` and ``stalled`` (neither: they ran out of time); ``None``
@@ -258,6 +298,7 @@ def main(argv=None) -> dict:
     by_heading = collisions_by_start_heading(result)
     stalls = stalls_by_gap(result)
     opposing = opposing_by_outcome(result)
+    narrow = narrow_column_passes(result)
     row = {
         **result.row(),
         **gap_response(result),
@@ -265,6 +306,7 @@ def main(argv=None) -> dict:
         "by_start_heading": by_heading,
         "stalls_by_gap": stalls,
         "opposing_by_outcome": opposing,
+        "narrow_column_passes": narrow,
         "checkpoint": args.checkpoint,
     }
     print(result.markdown(config.method))
@@ -287,6 +329,7 @@ def main(argv=None) -> dict:
             shown = f"{low:g}-{high:g}" if high is not None else f">= {low:g}"
         print(f"| {shown} | {r['stalled']} | {r['distance_m']} |")
     print("share of steps with opposed commands (c_m), by outcome:", opposing)
+    print("columns with a middle gap under 0.6 m, how the team met them:", narrow)
     print(json.dumps(row))
     if args.json:
         Path(args.json).write_text(json.dumps(row, indent=1))

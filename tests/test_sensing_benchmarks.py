@@ -194,3 +194,28 @@ def test_opposing_by_outcome_averages_each_outcomes_trials(load_benchmark):
     assert by_outcome(result) == pytest.approx({"arrived": 0.2, "collided": 0.2, "stalled": 0.8})
     outcomes["collided"] = [False, True, True, False]  # the stalled trial collided after all
     assert by_outcome(result)["stalled"] is None
+
+
+def test_narrow_column_passes_sorts_the_narrow_columns_by_the_way_through(load_benchmark):
+    passes = load_benchmark("forest_gap_response").narrow_column_passes
+    # column 0 at x = 1 has a 0.2 m middle gap, column 1 at x = 3 a 1.4 m one (not narrow)
+    column = [[1.0, -0.3], [1.0, 0.3], [3.0, -0.9], [3.0, 0.9]]
+    ends = [(4.0, 0.0), (4.0, 1.1), (-0.5, 0.0), (4.0, -1.0)]  # crossing x = 1 at these y
+    paths = torch.stack([torch.tensor([[-1.0, y], [x, y]]) for x, y in ends])
+    result = SimpleNamespace(
+        obstacle_layout=torch.tensor([column] * 4),
+        payload_paths=paths,
+        scene_spec=SimpleNamespace(extras={"tree_radius": 0.2}),
+        outcomes=lambda: {"collided": [True, False, False, True]},
+    )
+    counts = passes(result)
+    assert (counts["middle"], counts["side"], counts["stopped"]) == (1, 2, 1)
+    assert (counts["middle_collided"], counts["side_collided"], counts["stopped_collided"]) == (
+        1,
+        1,
+        0,
+    )
+    wide_too = passes(result, narrow=2.0)  # column 1 counts too, met as column 0 was
+    assert (wide_too["middle"], wide_too["side"], wide_too["stopped"]) == (2, 4, 2)
+    with pytest.raises(ValueError, match="forest"):
+        passes(SimpleNamespace(obstacle_layout=None, payload_paths=paths))
