@@ -557,6 +557,7 @@ CHECKS = {
     "gate_offset_range": lambda b, v: _check_gate_range("offset", (0.1, 0.2)),
     "scene_defaults": lambda b, v: _check_scene_defaults(),
     "forest_narrow_fraction": lambda b, v: _check_forest_narrow_fraction(),
+    "forest_goal_spread": lambda b, v: _check_forest_goal_spread(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
 
@@ -579,6 +580,19 @@ def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFA
         build_allocator(dataclasses.replace(config, method=m), 2).inner.time_aware
         for m in ("safe_happo", "macpo")
     )
+
+
+def _check_forest_goal_spread():  # the forest only, training only
+    from torchrl_collab.training import build_env
+
+    config = TrainConfig(scene="forest", forest_goal_spread=0.6, num_envs=64, num_threads=1)
+    env = build_env(config).base_env
+    goal_y = env.reset()["destination"][:, 1]
+    with pytest.raises(ValueError, match="--forest-goal-spread draws the forest"):
+        TrainConfig(scene="gate", forest_goal_spread=0.5)
+    with pytest.raises(ValueError, match=r"--forest-goal-spread must be in \[0, 0.8\] m"):
+        TrainConfig(scene="forest", forest_goal_spread=0.9)
+    return env.scene.extras["goal_spread"] == 0.6 and bool(0.3 < goal_y.abs().max() <= 0.6)
 
 
 def _check_forest_narrow_fraction():  # the Built runs use the corridor: build a forest run's env
@@ -665,6 +679,7 @@ def test_every_field_has_a_check():
         "gate_offset_range",
         "scene_defaults",
         "forest_narrow_fraction",  # the forest only: checked on its own config
+        "forest_goal_spread",  # the forest only: checked on its own config
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
         "allocator_time_aware",  # excludes allocator_detrend: checked on its own config

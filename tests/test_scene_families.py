@@ -291,3 +291,21 @@ def test_forest_narrow_fraction_is_training_only_and_checked():
         TrainConfig(scene="forest", forest_narrow_fraction=-0.1)
     with pytest.raises(ValueError, match="--forest-narrow-fraction draws the forest's trees"):
         TrainConfig(scene="gate", forest_narrow_fraction=0.3)
+
+
+def test_forest_goal_spread_moves_the_destination_each_robot_observes():
+    from torchrl_collab.envs import TransportEnv
+    from torchrl_collab.envs.scenes import forest
+
+    env = TransportEnv(forest(goal_spread=0.8), num_envs=32, seed=0, num_threads=1)
+    td = env.reset()
+    goal = td["destination"]
+    assert (goal[:, 0] == 7.2 + 1.2).all() and goal[:, 1].abs().max() <= 0.8
+    assert goal[:, 1].std() > 0.3  # spread over the range, not on the centre line
+    # each robot's block opens with the destination (ROBOT_FEATURES)
+    torch.testing.assert_close(td["agents", "observation"][..., :2], goal[:, None].expand(32, 2, 2))
+    # the trees are drawn as without the spread: the same seed, the same forest
+    plain = TransportEnv("forest", num_envs=32, seed=0, num_threads=1)
+    plain.reset()
+    torch.testing.assert_close(env.obstacle_layout, plain.obstacle_layout)
+    assert (plain.reset()["destination"][:, 1] == 0).all()

@@ -611,6 +611,7 @@ def forest(
     tree_radius: float = 0.2,
     range_rays: int = 24,
     narrow_fraction: float = 0.0,
+    goal_spread: float = 0.0,
 ) -> TransportScene:
     """A ``length`` x ``width`` strip with sparse trees, redrawn at every reset.
 
@@ -635,6 +636,14 @@ def forest(
     every evaluation) about 1 column in 10 is drawn so, and the policies trained on
     that steered into the narrow middle gap (README, *Beyond the gate*).
 
+    ``goal_spread`` (m, for training) draws each layout's destination at
+    ``y ~ U(-goal_spread, goal_spread)`` beyond the trees instead of on the centre line,
+    so that the way to it often runs through a side gap; at most ``width / 2 - 0.85`` (0.8 m
+    with the defaults: the team, 0.75 m from the payload's centre to its farthest part,
+    then arrives clear of the strip's walls). The layout then carries the destination
+    (a :class:`SceneLayout`); with 0 (the default, and every evaluation) it is the
+    tree centres alone, drawn exactly as before.
+
     Examples:
         >>> layout = forest(narrow_fraction=1.0).sample_layout(500, torch.Generator().manual_seed(0))
         >>> middle_gap = layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * 0.2  # [n, columns]
@@ -644,6 +653,13 @@ def forest(
         Traceback (most recent call last):
         ...
         ValueError: forest: narrow_fraction must be in [0, 1], got 1.5
+        >>> goals = forest(goal_spread=0.8).sample_layout(500, torch.Generator().manual_seed(0))
+        >>> bool(goals.destination[:, 1].abs().max() <= 0.8), goals.centre.shape
+        (True, torch.Size([500, 6, 2]))
+        >>> forest(goal_spread=1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: forest: goal_spread must be in [0, 0.8] for a 3.3 m wide strip, got 1.0
     """
     if columns < 1:
         raise ValueError(f"forest: columns must be >= 1, got {columns}")
@@ -652,13 +668,20 @@ def forest(
     if not 0.0 <= narrow_fraction <= 1.0:
         raise ValueError(f"forest: narrow_fraction must be in [0, 1], got {narrow_fraction}")
     half_w = width / 2
+    spread_max = round(half_w - 0.85, 6)
+    if not 0.0 <= goal_spread <= spread_max:
+        raise ValueError(
+            f"forest: goal_spread must be in [0, {spread_max:g}] for a {width:g} m wide strip, "
+            f"got {goal_spread}"
+        )
+    goal_x = length + 1.2
     spacing = length / columns
     start_room, goal_room = 3.2, 2.5
     obstacles = _room(-start_room, length + goal_room, -half_w, half_w)
     column_x = torch.tensor([(c + 0.5) * spacing for c in range(columns)], dtype=torch.float64)
     y_lo, y_hi = 0.1 + tree_radius, half_w - 0.25 - tree_radius  # |y| range of a tree
 
-    def sample_layout(n: int, generator: torch.Generator) -> torch.Tensor:
+    def sample_layout(n: int, generator: torch.Generator) -> torch.Tensor | SceneLayout:
         u = torch.rand(n, columns, 3, generator=generator, dtype=torch.float64)
         x = column_x + (u[..., 0] - 0.5) * (spacing - 4 * tree_radius) * 0.5
         lower = -(y_lo + u[..., 1] * (y_hi - y_lo))
@@ -674,9 +697,15 @@ def forest(
             upper = torch.where(junction, s - a, upper)
         xs = torch.stack([x, x], -1)
         ys = torch.stack([lower, upper], -1)
-        return torch.stack([xs, ys], -1).reshape(n, 2 * columns, 2)
+        centre = torch.stack([xs, ys], -1).reshape(n, 2 * columns, 2)
+        if not goal_spread:
+            return centre
+        goal_y = (2 * torch.rand(n, generator=generator, dtype=torch.float64) - 1) * goal_spread
+        destination = torch.stack([torch.full_like(goal_y, goal_x), goal_y], -1)
+        return SceneLayout(centre=centre, destination=destination)
 
-    default = sample_layout(1, torch.Generator().manual_seed(0))[0]
+    first = sample_layout(1, torch.Generator().manual_seed(0))  # the trees are drawn first
+    default = (first.centre if isinstance(first, SceneLayout) else first)[0]
     movable = tuple(
         Obstacle("cylinder", (float(x), float(y)), (tree_radius,), label=f"tree{k}")
         for k, (x, y) in enumerate(default.tolist())
@@ -685,7 +714,7 @@ def forest(
         name="forest",
         obstacles=tuple(obstacles),
         start=Region((-1.9, 0.0), (0.3, 0.5)),
-        destination=(length + 1.2, 0.0),
+        destination=(goal_x, 0.0),
         bounds=(-start_room, length + goal_room, -half_w, half_w),
         movable=movable,
         sample_layout=sample_layout,
@@ -695,6 +724,7 @@ def forest(
             "forest_width": width,
             "tree_radius": tree_radius,
             "narrow_fraction": narrow_fraction,
+            "goal_spread": goal_spread,
         },
     )
 

@@ -250,6 +250,14 @@ class TrainConfig:
             "evaluation always draws the plain forest)"
         },
     )
+    forest_goal_spread: float = field(
+        default=0.0,
+        metadata={
+            "help": "forest: draw each training layout's destination up to this far (m) either "
+            "side of the centre line, so that the way often runs through a side gap (in "
+            "[0, 0.8]; the evaluation keeps the paper's centred destination)"
+        },
+    )
     scene_defaults: dict = field(
         default_factory=dict,
         metadata={"cli": False, "help": "the entries of SCENE_DEFAULTS that parse_config applied"},
@@ -502,6 +510,14 @@ class TrainConfig:
         if self.forest_narrow_fraction and self.scene != "forest":
             raise ValueError(
                 f"--forest-narrow-fraction draws the forest's trees; --scene is {self.scene!r}"
+            )
+        if self.forest_goal_spread and self.scene != "forest":
+            raise ValueError(
+                f"--forest-goal-spread draws the forest's destinations; --scene is {self.scene!r}"
+            )
+        if not 0 <= self.forest_goal_spread <= 0.8:
+            raise ValueError(
+                f"--forest-goal-spread must be in [0, 0.8] m, got {self.forest_goal_spread}"
             )
         if not self.layout_ramp_frames >= 0:
             raise ValueError(f"--layout-ramp-frames must be >= 0, got {self.layout_ramp_frames}")
