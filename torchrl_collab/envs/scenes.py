@@ -638,7 +638,9 @@ def forest(
 
     ``goal_spread`` (m, for training) draws each layout's destination at
     ``y ~ U(-goal_spread, goal_spread)`` beyond the trees instead of on the centre line,
-    so that the way to it often runs through a side gap; at most ``width / 2 - 0.85`` (0.8 m
+    so that training does not hold the team to one path down the middle (the policies
+    trained on a centred destination never took a side gap; with 0.8 m neither did seed
+    0's, but it touched half as often: README, *Beyond the gate*); at most ``width / 2 - 0.85`` (0.8 m
     with the defaults: the team, 0.75 m from the payload's centre to its farthest part,
     then arrives clear of the strip's walls). The layout then carries the destination
     (a :class:`SceneLayout`); with 0 (the default, and every evaluation) it is the

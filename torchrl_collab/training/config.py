@@ -254,8 +254,8 @@ class TrainConfig:
         default=0.0,
         metadata={
             "help": "forest: draw each training layout's destination up to this far (m) either "
-            "side of the centre line, so that the way often runs through a side gap (in "
-            "[0, 0.8]; the evaluation keeps the paper's centred destination)"
+            "side of the centre line, so that training does not hold the team to one path "
+            "down the middle (in [0, 0.8]; the evaluation keeps the paper's centred destination)"
         },
     )
     scene_defaults: dict = field(
