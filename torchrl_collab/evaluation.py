@@ -95,9 +95,9 @@ class EvaluationResult:
     def row(self) -> dict:
         """The JSON row: ``collision_rate``, ``arrival_rate``, ``straightness``, ``time_s``,
         ``trials``, ``scene``, ``robot``, ``fell_rate``, ``opposing_rate`` (and
-        ``reached_rate``: arrivals, collided or not), and ``eval_seed``, the seed of the initial positions; with the
-        closest approaches measured, also their :meth:`approach_summary` under
-        ``closest_approach``."""
+        ``reached_rate``: arrivals, collided or not), and ``eval_seed``, the seed of the
+        initial positions; with the closest approaches measured, also their
+        :meth:`approach_summary` under ``closest_approach``."""
         keys = (
             "collision_rate",
             "arrival_rate",
