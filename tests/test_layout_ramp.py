@@ -3,8 +3,16 @@
 import pytest
 import torch
 
-from torchrl_collab.envs import LayoutRamp, TransportEnv, corridor, corridor_family, gate_family
+from torchrl_collab.envs import (
+    LayoutRamp,
+    TransportEnv,
+    corridor,
+    corridor_family,
+    forest,
+    gate_family,
+)
 from torchrl_collab.envs.curriculum import spread_uniform
+from torchrl_collab.envs.scenes import NARROW_GAP
 from torchrl_collab.training import (
     TrainConfig,
     Trainer,
@@ -114,9 +122,38 @@ def test_env_widens_its_layouts_with_the_steps_it_has_taken():
     assert float(width.min()) < 1.275 or float(width.max()) > 1.425
 
 
+def _narrow_share(env) -> float:
+    """Share of the env's tree columns (lower tree, upper tree) with a middle gap under
+    ``NARROW_GAP`` free."""
+    trees = env.obstacle_geometry.centre[:, -6:]
+    gap = trees[:, 1::2, 1] - trees[:, 0::2, 1] - 2 * 0.2
+    return float((gap < NARROW_GAP).double().mean())
+
+
+def test_the_forest_ramp_adds_its_narrow_junctions_as_the_steps_go():
+    """On a forest with ``narrow_fraction`` the ramp's spread scales that fraction: at the
+    first step only the plain forest's share of narrow middles (about 1 column in 10), at
+    the ramp's end nearly all of them with ``narrow_fraction = 1``."""
+    env = TransportEnv(
+        forest(narrow_fraction=1.0), num_envs=200, seed=0, num_threads=1, layout_ramp=LayoutRamp(40)
+    )
+    env.reset()
+    assert 0.05 < _narrow_share(env) < 0.16
+    env.steps_taken = 20
+    env.reset()
+    assert 0.45 < _narrow_share(env) < 0.65
+    env.steps_taken = 40
+    env.reset()
+    assert _narrow_share(env) == 1.0
+    with pytest.raises(ValueError, match=r"forest: spread must lie in \[0, 1\]"):
+        env.scene.sample_layout(2, torch.Generator(), spread=1.5)
+
+
 def test_env_rejects_a_ramp_without_a_family_and_bad_clocks():
     with pytest.raises(ValueError, match="layout_ramp needs a scene family"):
         TransportEnv("corridor", num_envs=2, layout_ramp=LayoutRamp(5))
+    with pytest.raises(ValueError, match="or a forest with narrow_fraction > 0"):
+        TransportEnv(forest(), num_envs=2, layout_ramp=LayoutRamp(5))  # nothing to ramp
     with pytest.raises(ValueError, match="layout_ramp must be None or a LayoutRamp"):
         TransportEnv(corridor_family(), num_envs=2, layout_ramp=0.5)
     with pytest.raises(ValueError, match="steps_taken must be an integer >= 0"):
@@ -138,6 +175,11 @@ def test_config_builds_the_ramp_in_steps_of_each_env_and_checks_the_flag():
         TrainConfig(scene="corridor", layout_ramp_frames=1000)
     with pytest.raises(ValueError, match="--layout-ramp-frames widens a scene family"):
         TrainConfig(scene="forest", randomise_scene=True, layout_ramp_frames=1000)
+    ramped = TrainConfig(
+        scene="forest", forest_narrow_fraction=0.25, num_envs=4, layout_ramp_frames=1000
+    )
+    env = build_env(ramped).base_env
+    assert env.layout_ramp == LayoutRamp(250) and env.scene.extras["narrow_fraction"] == 0.25
     with pytest.raises(ValueError, match="--layout-ramp-frames must be >= 0"):
         TrainConfig(scene="corridor", randomise_scene=True, layout_ramp_frames=-1)
 

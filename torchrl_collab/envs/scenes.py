@@ -634,7 +634,13 @@ def forest(
     ``NARROW_GAP`` (0.6 m, about twice the team's width) and a side gap is the way
     through. With 0 (the default, and
     every evaluation) about 1 column in 10 is drawn so, and the policies trained on
-    that steered into the narrow middle gap (README, *Beyond the gate*).
+    that steered into the narrow middle gap (README, *Beyond the gate*). Under a
+    :class:`~torchrl_collab.envs.LayoutRamp` the fraction grows with the ramp:
+    ``sample_layout(n, generator, spread=s)`` redraws ``narrow_fraction * s`` of the
+    columns (from the same random draws, so ``s = 1`` is the plain call), so that the
+    team first learns to move through the plain forest and meets the extra junctions as
+    it goes (drawn at 0.25 or 0.5 from the first step, training collapsed: the team
+    learnt to stand).
 
     ``goal_spread`` (m, for training) draws each layout's destination at
     ``y ~ U(-goal_spread, goal_spread)`` beyond the trees instead of on the centre line,
@@ -651,6 +657,11 @@ def forest(
         >>> middle_gap = layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * 0.2  # [n, columns]
         >>> bool((middle_gap < NARROW_GAP).all()), bool((middle_gap >= 0.2).all())
         (True, True)
+        >>> ramped = forest(narrow_fraction=1.0).sample_layout  # half of them at spread 0.5
+        >>> half = ramped(2000, torch.Generator().manual_seed(0), spread=0.5)
+        >>> gap = half[:, 1::2, 1] - half[:, 0::2, 1] - 2 * 0.2
+        >>> 0.5 < float((gap < NARROW_GAP).double().mean()) < 0.6  # 0.5 + 0.5 * about 0.1
+        True
         >>> forest(narrow_fraction=1.5)
         Traceback (most recent call last):
         ...
@@ -683,7 +694,11 @@ def forest(
     column_x = torch.tensor([(c + 0.5) * spacing for c in range(columns)], dtype=torch.float64)
     y_lo, y_hi = 0.1 + tree_radius, half_w - 0.25 - tree_radius  # |y| range of a tree
 
-    def sample_layout(n: int, generator: torch.Generator) -> torch.Tensor | SceneLayout:
+    def sample_layout(
+        n: int, generator: torch.Generator, spread: float = 1.0
+    ) -> torch.Tensor | SceneLayout:
+        if not 0.0 <= spread <= 1.0:
+            raise ValueError(f"forest: spread must lie in [0, 1], got {spread}")
         u = torch.rand(n, columns, 3, generator=generator, dtype=torch.float64)
         x = column_x + (u[..., 0] - 0.5) * (spacing - 4 * tree_radius) * 0.5
         lower = -(y_lo + u[..., 1] * (y_hi - y_lo))
@@ -694,7 +709,7 @@ def forest(
             s = 2 * y_lo + v[..., 1] * (s_hi - 2 * y_lo)
             a_lo, a_hi = (s - y_hi).clamp(min=y_lo), (s - y_lo).clamp(max=y_hi)  # both in band
             a = a_lo + v[..., 2] * (a_hi - a_lo)
-            junction = v[..., 0] < narrow_fraction
+            junction = v[..., 0] < narrow_fraction * spread  # the same draws at any spread
             lower = torch.where(junction, -a, lower)
             upper = torch.where(junction, s - a, upper)
         xs = torch.stack([x, x], -1)

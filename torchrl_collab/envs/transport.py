@@ -193,7 +193,8 @@ class TransportEnv(EnvBase):
         layout_ramp: a training-time curriculum for a scene family,
             :class:`~torchrl_collab.envs.curriculum.LayoutRamp`: draw the layouts on the
             middle ``layout_ramp.spread(steps_taken)`` of the family's ranges (``None``:
-            the full ranges).
+            the full ranges); on a forest with a ``narrow_fraction``, that fraction times
+            the spread of its columns has a narrow middle gap.
         steps_taken: control steps each env is taken to have run already (a resumed run's);
             :attr:`steps_taken` counts on from it at every step.
 
@@ -303,10 +304,11 @@ class TransportEnv(EnvBase):
                 raise ValueError(
                     f"layout_ramp must be None or a LayoutRamp, got {type(layout_ramp).__name__}"
                 )
-            if "family_of" not in self.scene.extras:
+            extras = self.scene.extras
+            if "family_of" not in extras and not extras.get("narrow_fraction"):
                 raise ValueError(
-                    f"layout_ramp needs a scene family (gate_family, corridor_family), got "
-                    f"scene {self.scene.name!r}"
+                    "layout_ramp needs a scene family (gate_family, corridor_family) or a "
+                    f"forest with narrow_fraction > 0, got scene {self.scene.name!r}"
                 )
         if isinstance(steps_taken, bool) or not isinstance(steps_taken, int) or steps_taken < 0:
             raise ValueError(f"steps_taken must be an integer >= 0, got {steps_taken!r}")

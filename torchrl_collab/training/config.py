@@ -222,7 +222,8 @@ class TrainConfig:
             "help": "with --randomise-scene: frames over which the family's ranges widen from "
             "their middle variant to the full ranges (torchrl_collab.envs.LayoutRamp; training "
             "only, the evaluation draws over the full ranges; the corridor family: 4M, from "
-            "FAMILY_DEFAULTS); 0: the full ranges from the start"
+            "FAMILY_DEFAULTS); on the forest, frames over which --forest-narrow-fraction "
+            "grows from 0; 0: the full ranges from the start"
         },
     )
     gate_width_range: tuple[float, float] = field(
@@ -521,11 +522,13 @@ class TrainConfig:
             )
         if not self.layout_ramp_frames >= 0:
             raise ValueError(f"--layout-ramp-frames must be >= 0, got {self.layout_ramp_frames}")
-        if self.layout_ramp_frames and not (self.randomise_scene and self.scene != "forest"):
+        ramps = self.forest_narrow_fraction > 0 if self.scene == "forest" else self.randomise_scene
+        if self.layout_ramp_frames and not ramps:
             raise ValueError(
                 "--layout-ramp-frames widens a scene family's ranges: it needs "
-                "--randomise-scene on a gate or the corridor, got "
-                f"--scene {self.scene} with randomise_scene={self.randomise_scene}"
+                "--randomise-scene on a gate or the corridor, or --forest-narrow-fraction "
+                f"> 0 on the forest, got --scene {self.scene} with randomise_scene="
+                f"{self.randomise_scene}, forest_narrow_fraction={self.forest_narrow_fraction}"
             )
         self.scene_family_kwargs()  # ranges that cannot be built raise here
         self._validate_collector()
