@@ -17,7 +17,9 @@ And it splits the collided trials by the rod's heading at the start (``by_start_
 side by side, diagonal, in line), and the trials that ran out of time by the middle gap of
 the column they stopped before (``stalls_by_gap``); and, for the columns whose middle
 gap is under 0.6 m free, whether the team went through the middle, through a side gap
-or stopped before them (``narrow_column_passes``). ``opposing_by_outcome`` gives the
+or stopped before them (``narrow_column_passes``), and the trials' outcomes by their
+layout's narrowest middle gap (``outcomes_by_narrowest_gap``: where a layout needs a side
+gap, as the team cannot thread one under about 0.4 m). ``opposing_by_outcome`` gives the
 mean share of control steps in which the robots' commands opposed along the link (the
 paper's ``c_m``) over the trials that arrived, collided and ran out of time: a team that
 stalls in a tug of war along the rod shows it there.
@@ -213,6 +215,53 @@ def narrow_column_passes(result, narrow: float = NARROW_GAP) -> dict[str, int]:
     return counts
 
 
+#: Bins of a trial's narrowest middle gap (m free): the team (0.31 m wide) cannot thread one
+#: under about 0.4 m, so those layouts need a side gap.
+NARROWEST_EDGES = (0.0, 0.3, 0.4, 0.5, 0.6, 0.9, math.inf)
+
+
+def outcomes_by_narrowest_gap(result, edges: tuple[float, ...] = NARROWEST_EDGES) -> list[dict]:
+    """The trials' outcomes by the free width of their layout's narrowest middle gap
+    (``min`` over the columns of ``y_upper - y_lower - 2 r``): per bin, ``trials``,
+    ``arrived``, ``collided`` and ``stalled`` (neither: they ran out of time).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> narrow = [[1.0, -0.3], [1.0, 0.3], [3.0, -0.9], [3.0, 0.9]]  # 0.2 and 1.4 m free
+        >>> wide = [[1.0, -0.9], [1.0, 0.9], [3.0, -0.9], [3.0, 0.9]]
+        >>> result = SimpleNamespace(obstacle_layout=torch.tensor([narrow, wide, wide]),
+        ...     scene_spec=SimpleNamespace(extras={"tree_radius": 0.2}),
+        ...     outcomes=lambda: {"collided": [True, False, False], "arrived": [False, True, False]})
+        >>> [(r["gap_m"], r["trials"], r["arrived"], r["collided"], r["stalled"])
+        ...  for r in outcomes_by_narrowest_gap(result) if r["trials"]]
+        [((0.0, 0.3), 1, 0, 1, 0), ((0.9, None), 2, 1, 0, 1)]
+    """
+    layout = result.obstacle_layout  # [T, 2 C, 2]
+    if layout is None or layout.shape[1] % 2:
+        raise ValueError(
+            "outcomes_by_narrowest_gap needs a forest evaluation (trees in columns of two)"
+        )
+    outcome = result.outcomes()
+    collided = torch.tensor(outcome["collided"], dtype=torch.bool)
+    arrived = torch.tensor(outcome["arrived"], dtype=torch.bool)
+    radius = result.scene_spec.extras["tree_radius"]
+    narrowest = (layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * radius).amin(1)  # [T]
+    rows = []
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        inside = (narrowest >= low) & (narrowest < high)
+        rows.append(
+            {
+                "gap_m": (low, high if math.isfinite(high) else None),
+                "trials": int(inside.sum()),
+                "arrived": int((inside & arrived).sum()),
+                "collided": int((inside & collided).sum()),
+                "stalled": int((inside & ~arrived & ~collided).sum()),
+            }
+        )
+    return rows
+
+
 def opposing_by_outcome(result) -> dict[str, float | None]:
     """Mean ``opposing_share`` (steps with ``c_m``'s indicator up, per trial) over the trials
     that ``arrived``, ``collided`` and ``stalled`` (neither: they ran out of time); ``None``
@@ -299,6 +348,7 @@ def main(argv=None) -> dict:
     stalls = stalls_by_gap(result)
     opposing = opposing_by_outcome(result)
     narrow = narrow_column_passes(result)
+    by_narrowest = outcomes_by_narrowest_gap(result)
     row = {
         **result.row(),
         **gap_response(result),
@@ -307,6 +357,7 @@ def main(argv=None) -> dict:
         "stalls_by_gap": stalls,
         "opposing_by_outcome": opposing,
         "narrow_column_passes": narrow,
+        "outcomes_by_narrowest_gap": by_narrowest,
         "checkpoint": args.checkpoint,
     }
     print(result.markdown(config.method))
@@ -330,6 +381,12 @@ def main(argv=None) -> dict:
         print(f"| {shown} | {r['stalled']} | {r['distance_m']} |")
     print("share of steps with opposed commands (c_m), by outcome:", opposing)
     print("columns with a middle gap under 0.6 m, how the team met them:", narrow)
+    print("| narrowest middle gap m | trials | arrived | collided | ran out of time |")
+    print("|---|---|---|---|---|")
+    for r in by_narrowest:
+        low, high = r["gap_m"]
+        shown = f"{low:g}-{high:g}" if high is not None else f">= {low:g}"
+        print(f"| {shown} | {r['trials']} | {r['arrived']} | {r['collided']} | {r['stalled']} |")
     print(json.dumps(row))
     if args.json:
         Path(args.json).write_text(json.dumps(row, indent=1))

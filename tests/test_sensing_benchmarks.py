@@ -1,6 +1,7 @@
 """benchmarks/forest_gap_response.py and benchmarks/range_finders.py: their formulas, tiny runs."""
 
 import json
+import math
 from types import SimpleNamespace
 
 import pytest
@@ -194,6 +195,37 @@ def test_opposing_by_outcome_averages_each_outcomes_trials(load_benchmark):
     assert by_outcome(result) == pytest.approx({"arrived": 0.2, "collided": 0.2, "stalled": 0.8})
     outcomes["collided"] = [False, True, True, False]  # the stalled trial collided after all
     assert by_outcome(result)["stalled"] is None
+
+
+def test_outcomes_by_narrowest_gap_bins_each_trial_by_its_narrowest_column(load_benchmark):
+    by_narrowest = load_benchmark("forest_gap_response").outcomes_by_narrowest_gap
+    # trial 0: columns of 0.45 and 0.2 m free (its narrowest: 0.2); trial 1: 0.45 and 1.4;
+    # trial 2: 1.4 and 1.4
+    narrow, mid, wide = [[-0.3, 0.3], [-0.425, 0.425], [-0.9, 0.9]]
+    layouts = [(mid, narrow), (mid, wide), (wide, wide)]
+    layout = torch.tensor(
+        [[[x, y] for x, pair in ((1.0, a), (3.0, b)) for y in pair] for a, b in layouts]
+    )
+    result = SimpleNamespace(
+        obstacle_layout=layout,
+        scene_spec=SimpleNamespace(extras={"tree_radius": 0.2}),
+        outcomes=lambda: {"collided": [False, True, False], "arrived": [False, False, True]},
+    )
+    rows = {r["gap_m"]: r for r in by_narrowest(result)}
+    assert sum(r["trials"] for r in rows.values()) == 3
+    assert rows[(0.0, 0.3)] == {
+        "gap_m": (0.0, 0.3),
+        "trials": 1,
+        "arrived": 0,
+        "collided": 0,
+        "stalled": 1,
+    }
+    assert (rows[(0.4, 0.5)]["trials"], rows[(0.4, 0.5)]["collided"]) == (1, 1)
+    assert (rows[(0.9, None)]["trials"], rows[(0.9, None)]["arrived"]) == (1, 1)
+    coarse = by_narrowest(result, edges=(0.0, 1.0, math.inf))
+    assert [r["trials"] for r in coarse] == [2, 1]
+    with pytest.raises(ValueError, match="forest"):
+        by_narrowest(SimpleNamespace(obstacle_layout=None))
 
 
 def test_narrow_column_passes_sorts_the_narrow_columns_by_the_way_through(load_benchmark):
