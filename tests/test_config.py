@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_collab.envs import TEAMS, make_env
+from torchrl_collab.envs import TEAMS, OpposingCommandCost, make_env
 from torchrl_collab.modules import make_agent_actors
 from torchrl_collab.objectives import make_mappo_modules
 from torchrl_collab.training import TrainConfig, build_policy_and_update, parse_config
@@ -117,6 +117,7 @@ NON_DEFAULT = dict(
     hard_start_capacity=64,
     hard_start_timeouts=True,
     opposing_weight=0.0,
+    opposing_tolerance=0.05,
     actor_lr=1e-3,
     critic_lr=2e-3,
     epochs=2,
@@ -361,8 +362,6 @@ def _penalty(env):
 
 
 def _opposing(env):
-    from torchrl_collab.envs import OpposingCommandCost
-
     return [t.weight for t in env.transform if isinstance(t, OpposingCommandCost)]
 
 
@@ -473,6 +472,10 @@ CHECKS = {
     ),
     "opposing_weight": lambda b, v: (
         _opposing(b("safe_happo").env) == _opposing(b("happo").env) == [v]
+    ),
+    "opposing_tolerance": lambda b, v: (
+        [t.tolerance for t in b("safe_happo").env.transform if isinstance(t, OpposingCommandCost)]
+        == [v]
     ),
     "actor_lr": lambda b, v: (
         all(_lr(o) == v for o in b("safe_happo").update.actor_optimizers)

@@ -173,6 +173,36 @@ def test_opposing_command_cost_matches_the_pairwise_definition(n):
     assert want.sum() > 0
 
 
+@pytest.mark.parametrize("n", [2, 3])
+def test_opposing_command_cost_dead_band_is_in_m_per_s_along_the_unit_link(n):
+    """With ``tolerance`` tau a pair counts only when both projections on the *unit* link
+    exceed tau with opposite signs, whatever the link's length; tau = 0 is the sign test."""
+    g = torch.Generator().manual_seed(10 + n)
+    agents = 3.0 * torch.randn(256, n, 2, generator=g)  # links of every length
+    command = 0.3 * torch.randn(256, n, 2, generator=g)
+    td, nxt = _pair(agents_before=agents, command=command, n=n, batch=256)
+    tau = 0.1
+    got = OpposingCommandCost(tolerance=tau)._step(td, nxt)["cost_terms", "opposing_command"]
+    want = torch.zeros(256, 1)
+    for i in range(n):
+        for j in range(i + 1, n):
+            unit = agents[:, j] - agents[:, i]
+            unit = unit / unit.norm(dim=-1, keepdim=True)
+            a, b = (command[:, i] * unit).sum(-1), (command[:, j] * unit).sum(-1)
+            want += ((a * b < 0) & (a.abs() > tau) & (b.abs() > tau))[:, None]
+    assert torch.equal(got, want)
+    paper = OpposingCommandCost()._step(td, nxt.clone())["cost_terms", "opposing_command"]
+    assert 0 < want.sum() < paper.sum()  # the band drops some opposed pairs, not all
+    # a tug of war well beyond the band still counts; a sidestep with small noise does not
+    agents = torch.tensor([[[0.0, 0.0], [1.2, 0.0]]] * 2)
+    command = _commands([[[-0.3, 0.0], [0.3, 0.0]], [[0.05, 0.5], [-0.05, 0.5]]])
+    td, nxt = _pair(agents_before=agents, command=command, batch=2)
+    got = OpposingCommandCost(tolerance=tau)._step(td, nxt)["cost_terms", "opposing_command"]
+    assert got.squeeze(-1).tolist() == [1.0, 0.0]
+    with pytest.raises(ValueError, match="tolerance must be a finite number >= 0"):
+        OpposingCommandCost(tolerance=-0.1)
+
+
 def test_collision_cost_counts_points_in_contact():
     collision = torch.zeros(B, N, 4)
     collision[1, 0, 2] = 1.0

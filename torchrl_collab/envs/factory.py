@@ -35,6 +35,7 @@ def make_env(
     hold_destination: bool = True,
     clearance_margin: float | None = None,
     clearance_weight: float = 1.0,
+    opposing_tolerance: float = 0.0,
     **env_kwargs,
 ) -> TransformedEnv:
     """A :class:`TransportEnv` with the paper's reward and cost terms and the episode metrics.
@@ -57,6 +58,8 @@ def make_env(
             safety margin; not one of the paper's terms), and the env reports the
             clearances (``clearance=True``).
         clearance_weight: ``w_k`` of that term, per part and step.
+        opposing_tolerance: the dead band of ``c_m``, m/s (:class:`OpposingCommandCost`'s
+            ``tolerance``; 0, the paper's: any opposed signs count).
         **env_kwargs: forwarded to :class:`TransportEnv`.
 
     Examples:
@@ -84,7 +87,7 @@ def make_env(
             base.arrival_radius,
             hold_steps=base.max_steps if hold_destination else None,
         ),
-        OpposingCommandCost(w["opposing_command"]),
+        OpposingCommandCost(w["opposing_command"], tolerance=opposing_tolerance),
         CollisionCost(w["collision"]),
     ]
     if clearance_margin is not None:

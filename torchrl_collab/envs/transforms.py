@@ -235,18 +235,40 @@ class OpposingCommandCost(_TeamTerm):
     between the two robots (the line through their centres at the time of the
     command). With more than two robots the cost sums over every pair.
 
+    With ``tolerance = tau > 0`` a command within ``tau`` (m/s) of zero along the link
+    has no direction: ``c_m = weight * I(a_l^a * a_l^b < 0, |a_l^a| > tau, |a_l^b| > tau)``,
+    ``a_l^i`` then the projection on the *unit* link. A deviation from the paper (whose
+    ``tau`` is 0): when the team moves across its link, both projections are about 0 and
+    the paper's sign test fires on the exploration noise about every other step, so it
+    prices sideways motion; the dead band keeps pricing robots that drive against each
+    other (README, *Beyond the gate*).
+
     Keyword Args:
         weight: ``w_m`` (1 in the paper).
+        tolerance: ``tau``, m/s (0, the paper's: any opposed signs count).
         command_key: the world-frame commanded linear velocities, ``[*B, n, 2]``
             (read from ``"next"``: the command applied during the step).
         position_key: the robots' centres, ``[*B, n, 2]``, read at the step's start.
         term_key: where the term is written.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> position = torch.tensor([[[0.0, 0.0], [1.2, 0.0]]])  # a link along x
+        >>> command = torch.tensor([[[0.05, 0.5], [-0.05, 0.5]]])  # sideways, 0.05 m/s apart
+        >>> td = TensorDict({("agents", "position"): position}, [1])
+        >>> nxt = TensorDict({("agents", "linear_command"): command}, [1])
+        >>> OpposingCommandCost().term(td, nxt).item(), OpposingCommandCost(tolerance=0.1).term(td, nxt).item()
+        (1.0, 0.0)
+        >>> nxt["agents", "linear_command"] = torch.tensor([[[-0.3, 0.0], [0.3, 0.0]]])  # a tug
+        >>> OpposingCommandCost(tolerance=0.1).term(td, nxt).item()
+        1.0
     """
 
     def __init__(
         self,
         weight: float = 1.0,
         *,
+        tolerance: float = 0.0,
         command_key: NestedKey = ("agents", "linear_command"),
         position_key: NestedKey = ("agents", "position"),
         term_key: NestedKey = ("cost_terms", "opposing_command"),
@@ -255,7 +277,9 @@ class OpposingCommandCost(_TeamTerm):
             in_keys=[command_key, position_key], term_key=term_key, team_key=TEAM_COST_KEY
         )
         self.weight = _check_weight("OpposingCommandCost", "weight", weight)
+        self.tolerance = _check_weight("OpposingCommandCost", "tolerance", tolerance)
         self._weight, self._zero = _scalar(self.weight), _scalar(0.0)
+        self._tolerance = _scalar(self.tolerance)
         self.command_key, self.position_key = command_key, position_key
         self._pairs: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -268,12 +292,23 @@ class OpposingCommandCost(_TeamTerm):
             self._pairs[key] = (pairs[:, 0].contiguous(), pairs[:, 1].contiguous())
         return self._pairs[key]
 
+    def _opposed(self, along_first, along_second, link) -> torch.Tensor:
+        """``[*B, P]`` bools: the pairs' projections (on the unscaled ``link``, ``[*B, P,
+        2]``) have opposite signs, each beyond the dead band (``tolerance * |link|``)."""
+        opposed = along_first * along_second < self._zero
+        if self.tolerance:
+            band = link.norm(dim=-1).mul_(self._tolerance)
+            opposed &= torch.minimum(along_first.abs(), along_second.abs()) > band
+        return opposed
+
     def term(self, tensordict, next_tensordict):
         command = next_tensordict.get(self.command_key)
         position = tensordict.get(self.position_key)
         if position.shape[-2] == 2:  # the paper's team, one pair: a third of the ops below
-            along = (command * position.diff(dim=-2)).sum(-1)  # [*B, 2]: a_i . (p_2 - p_1)
-            return (along.prod(-1, keepdim=True) < self._zero) * self._weight
+            link = position.diff(dim=-2)  # [*B, 1, 2]
+            along = (command * link).sum(-1)  # [*B, 2]: a_i . (p_2 - p_1)
+            opposed = self._opposed(along[..., :1], along[..., 1:], link)
+            return opposed * self._weight
         first, second = self._pair_index(position.shape[-2], position.device)
         # [*B, P, 2]; index_select(-2, i) is position[..., i, :], at less cost (all pairs by
         # broadcasting, [*B, n, n, 2], costs twice as much at n = 2)
@@ -281,7 +316,7 @@ class OpposingCommandCost(_TeamTerm):
         along_first = (command.index_select(-2, first) * link).sum(-1)
         along_second = (command.index_select(-2, second) * link).sum(-1)
         # the link's length scales both projections alike: the sign is what counts
-        opposing = (along_first * along_second < self._zero).sum(-1, keepdim=True)
+        opposing = self._opposed(along_first, along_second, link).sum(-1, keepdim=True)
         return opposing * self._weight
 
 

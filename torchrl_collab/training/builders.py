@@ -115,6 +115,7 @@ def build_env(
         seed=config.seed if seed is None else seed,
         cost_penalty=penalty,
         weights={"opposing_command": config.opposing_weight},
+        opposing_tolerance=config.opposing_tolerance,
         clearance_margin=config.clearance_margin or None,
         clearance_weight=config.clearance_weight,
         num_threads=config.num_threads or None,

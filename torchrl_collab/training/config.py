@@ -273,6 +273,14 @@ class TrainConfig:
             "e.g. for a team whose second robot cannot push: --team cart)"
         },
     )
+    opposing_tolerance: float = field(
+        default=0.0,
+        metadata={
+            "help": "dead band of c_m, m/s: a command within it of zero along the link has no "
+            "direction (0, the paper's: any opposed signs count; training only, the "
+            "evaluation's opposing_rate keeps the paper's test)"
+        },
+    )
     fixed_shares: tuple[float, ...] = field(
         default=(),
         metadata={
@@ -468,6 +476,7 @@ class TrainConfig:
             "clearance_margin",
             "clearance_weight",
             "opposing_weight",
+            "opposing_tolerance",
             "hard_start_clearance",
             "checkpoint_every_s",
         )
