@@ -561,6 +561,7 @@ CHECKS = {
     "scene_defaults": lambda b, v: _check_scene_defaults(),
     "forest_narrow_fraction": lambda b, v: _check_forest_narrow_fraction(),
     "forest_goal_spread": lambda b, v: _check_forest_goal_spread(),
+    "forest_start_spread": lambda b, v: _check_forest_start_spread(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
 
@@ -582,6 +583,25 @@ def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFA
     return all(
         build_allocator(dataclasses.replace(config, method=m), 2).inner.time_aware
         for m in ("safe_happo", "macpo")
+    )
+
+
+def _check_forest_start_spread():  # the forest only, training only
+    from torchrl_collab.training import build_env
+
+    config = TrainConfig(scene="forest", forest_start_spread=0.8, num_envs=256, num_threads=1)
+    env = build_env(config).base_env
+    start_y = env.reset()["payload", "position"][:, 1]
+    with pytest.raises(ValueError, match="--forest-start-spread draws the forest"):
+        TrainConfig(scene="gate", forest_start_spread=0.7)
+    with pytest.raises(ValueError, match=r"--forest-start-spread must be in \[0, 0.8\] m"):
+        TrainConfig(scene="forest", forest_start_spread=0.9)
+    plain = build_env(TrainConfig(scene="forest", num_envs=256, num_threads=1)).base_env
+    plain_y = plain.reset()["payload", "position"][:, 1]
+    return (
+        env.scene.extras["start_spread"] == 0.8
+        and bool(0.6 < start_y.abs().max() <= 0.8 + 1e-3)
+        and bool(plain_y.abs().max() <= 0.5 + 1e-3)
     )
 
 
@@ -683,6 +703,7 @@ def test_every_field_has_a_check():
         "scene_defaults",
         "forest_narrow_fraction",  # the forest only: checked on its own config
         "forest_goal_spread",  # the forest only: checked on its own config
+        "forest_start_spread",  # the forest only: checked on its own config
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
         "allocator_time_aware",  # excludes allocator_detrend: checked on its own config

@@ -612,6 +612,7 @@ def forest(
     range_rays: int = 24,
     narrow_fraction: float = 0.0,
     goal_spread: float = 0.0,
+    start_spread: float = 0.5,
 ) -> TransportScene:
     """A ``length`` x ``width`` strip with sparse trees, redrawn at every reset.
 
@@ -652,6 +653,12 @@ def forest(
     (a :class:`SceneLayout`); with 0 (the default, and every evaluation) it is the
     tree centres alone, drawn exactly as before.
 
+    ``start_spread`` (m) is the half-width of the band of the payload's start across the
+    strip, ``y ~ U(-start_spread, start_spread)`` (0.5, the default and every evaluation;
+    for training up to ``width / 2 - 0.85``, 0.8 m, so that the team in any heading starts
+    clear of the walls): wider, more of the training episodes meet a narrow column from
+    off the centre line, beside a side gap.
+
     Examples:
         >>> layout = forest(narrow_fraction=1.0).sample_layout(500, torch.Generator().manual_seed(0))
         >>> middle_gap = layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * 0.2  # [n, columns]
@@ -673,6 +680,8 @@ def forest(
         Traceback (most recent call last):
         ...
         ValueError: forest: goal_spread must be in [0, 0.8] for a 3.3 m wide strip, got 1.0
+        >>> forest(start_spread=0.8).start
+        Region(centre=(-1.9, 0.0), half_extent=(0.3, 0.8))
     """
     if columns < 1:
         raise ValueError(f"forest: columns must be >= 1, got {columns}")
@@ -686,6 +695,11 @@ def forest(
         raise ValueError(
             f"forest: goal_spread must be in [0, {spread_max:g}] for a {width:g} m wide strip, "
             f"got {goal_spread}"
+        )
+    if not 0.0 <= start_spread <= spread_max:
+        raise ValueError(
+            f"forest: start_spread must be in [0, {spread_max:g}] for a {width:g} m wide strip, "
+            f"got {start_spread}"
         )
     goal_x = length + 1.2
     spacing = length / columns
@@ -730,7 +744,7 @@ def forest(
     return TransportScene(
         name="forest",
         obstacles=tuple(obstacles),
-        start=Region((-1.9, 0.0), (0.3, 0.5)),
+        start=Region((-1.9, 0.0), (0.3, float(start_spread))),
         destination=(goal_x, 0.0),
         bounds=(-start_room, length + goal_room, -half_w, half_w),
         movable=movable,
@@ -742,6 +756,7 @@ def forest(
             "tree_radius": tree_radius,
             "narrow_fraction": narrow_fraction,
             "goal_spread": goal_spread,
+            "start_spread": start_spread,
         },
     )
 

@@ -46,8 +46,8 @@ ALLOCATORS = {"safe_happo": "ei", "uca": "uniform", "macpo": "ei"}
 def build_scene(config: TrainConfig) -> TransportScene:
     """``config.scene``, or with ``randomise_scene`` its family (:data:`SCENE_FAMILIES`)
     drawing the config's ranges; the forest with ``forest_narrow_fraction`` of its
-    columns drawn with a narrow middle gap and its destinations spread by
-    ``forest_goal_spread``.
+    columns drawn with a narrow middle gap, its destinations spread by
+    ``forest_goal_spread`` and its starts by ``forest_start_spread``.
 
     Examples:
         >>> build_scene(TrainConfig(scene="gate", randomise_scene=True)).name
@@ -57,7 +57,9 @@ def build_scene(config: TrainConfig) -> TransportScene:
     """
     if config.scene == "forest":  # its own family: it redraws its trees in any case
         return forest(
-            narrow_fraction=config.forest_narrow_fraction, goal_spread=config.forest_goal_spread
+            narrow_fraction=config.forest_narrow_fraction,
+            goal_spread=config.forest_goal_spread,
+            start_spread=config.forest_start_spread,
         )
     if config.randomise_scene:
         return SCENE_FAMILIES[config.scene](**config.scene_family_kwargs())

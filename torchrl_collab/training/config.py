@@ -259,6 +259,13 @@ class TrainConfig:
             "down the middle (in [0, 0.8]; the evaluation keeps the paper's centred destination)"
         },
     )
+    forest_start_spread: float = field(
+        default=0.5,
+        metadata={
+            "help": "forest: half-width (m) of the band across the strip the training "
+            "episodes start in (in [0, 0.8]; the paper's 0.5 and every evaluation's)"
+        },
+    )
     scene_defaults: dict = field(
         default_factory=dict,
         metadata={"cli": False, "help": "the entries of SCENE_DEFAULTS that parse_config applied"},
@@ -528,6 +535,14 @@ class TrainConfig:
         if not 0 <= self.forest_goal_spread <= 0.8:
             raise ValueError(
                 f"--forest-goal-spread must be in [0, 0.8] m, got {self.forest_goal_spread}"
+            )
+        if self.forest_start_spread != 0.5 and self.scene != "forest":
+            raise ValueError(
+                f"--forest-start-spread draws the forest's starts; --scene is {self.scene!r}"
+            )
+        if not 0 <= self.forest_start_spread <= 0.8:
+            raise ValueError(
+                f"--forest-start-spread must be in [0, 0.8] m, got {self.forest_start_spread}"
             )
         if not self.layout_ramp_frames >= 0:
             raise ValueError(f"--layout-ramp-frames must be >= 0, got {self.layout_ramp_frames}")
