@@ -562,6 +562,7 @@ CHECKS = {
     "forest_narrow_fraction": lambda b, v: _check_forest_narrow_fraction(),
     "forest_goal_spread": lambda b, v: _check_forest_goal_spread(),
     "forest_start_spread": lambda b, v: _check_forest_start_spread(),
+    "forest_side_starts": lambda b, v: _check_forest_side_starts(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
 
@@ -584,6 +585,20 @@ def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFA
         build_allocator(dataclasses.replace(config, method=m), 2).inner.time_aware
         for m in ("safe_happo", "macpo")
     )
+
+
+def _check_forest_side_starts():  # the forest only, training only
+    from torchrl_collab.training import build_env
+
+    config = TrainConfig(scene="forest", forest_side_starts=0.5, num_envs=256, num_threads=1)
+    env = build_env(config).base_env
+    start_y = env.reset()["payload", "position"][:, 1].abs()
+    with pytest.raises(ValueError, match="--forest-side-starts draws the forest"):
+        TrainConfig(scene="gate", forest_side_starts=0.5)
+    with pytest.raises(ValueError, match=r"--forest-side-starts must be in \[0, 1\]"):
+        TrainConfig(scene="forest", forest_side_starts=1.5)
+    lanes = float(((start_y >= 0.7 - 1e-3) & (start_y <= 1.0 + 1e-3)).double().mean())
+    return env.scene.extras["side_start_fraction"] == 0.5 and 0.4 < lanes < 0.6
 
 
 def _check_forest_start_spread():  # the forest only, training only
@@ -704,6 +719,7 @@ def test_every_field_has_a_check():
         "forest_narrow_fraction",  # the forest only: checked on its own config
         "forest_goal_spread",  # the forest only: checked on its own config
         "forest_start_spread",  # the forest only: checked on its own config
+        "forest_side_starts",  # the forest only: checked on its own config
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
         "allocator_time_aware",  # excludes allocator_detrend: checked on its own config

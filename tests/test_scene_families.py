@@ -309,3 +309,26 @@ def test_forest_goal_spread_moves_the_destination_each_robot_observes():
     plain.reset()
     torch.testing.assert_close(env.obstacle_layout, plain.obstacle_layout)
     assert (plain.reset()["destination"][:, 1] == 0).all()
+
+
+def test_forest_side_starts_put_the_team_in_line_in_a_side_lane_clear_of_the_walls():
+    from torchrl_collab.envs import TransportEnv
+    from torchrl_collab.envs.scenes import SIDE_LANE, forest
+
+    env = TransportEnv(forest(side_start_fraction=1.0), num_envs=200, seed=0, num_threads=1)
+    td = env.reset()
+    payload_y = td["payload", "position"][:, 1].abs()
+    assert bool(
+        (payload_y >= SIDE_LANE[0] - 1e-3).all() and (payload_y <= SIDE_LANE[1] + 1e-3).all()
+    )
+    robots = td["agents", "position"]  # [B, 2, 2]: in line along the strip
+    link = robots[:, 1] - robots[:, 0]
+    assert bool((link[:, 1].abs() <= 1.2 * math.sin(0.25) + 1e-3).all())
+    assert float(robots[..., 1].abs().max()) < 1.65 - 0.25 - 0.1  # a robot's corner, a margin
+    assert (link[:, 0] > 0).any() and (link[:, 0] < 0).any()  # either robot in front
+    # 0 draws the starts exactly as the plain forest does (the same random numbers)
+    plain = TransportEnv("forest", num_envs=32, seed=0, num_threads=1).reset()
+    zero = TransportEnv(forest(side_start_fraction=0.0), num_envs=32, seed=0, num_threads=1)
+    torch.testing.assert_close(zero.reset()["payload", "position"], plain["payload", "position"])
+    with pytest.raises(ValueError, match=r"side_start_fraction must be in \[0, 1\]"):
+        forest(side_start_fraction=-0.1)

@@ -134,6 +134,10 @@ class TransportScene:
             in rad (default: any heading, so the team often starts side by side).
         robot_yaw_range: each robot's initial heading is drawn uniformly in
             this interval, in rad.
+        sample_start: ``(k, generator) -> (centre [k, 2], heading [k])`` float64, the
+            payload's initial positions and headings, drawn instead of from ``start`` and
+            ``heading_range`` (``None``: those; ``start`` still bounds a replayed hard
+            start).
     """
 
     name: str
@@ -147,6 +151,7 @@ class TransportScene:
     heading_range: tuple[float, float] = (-math.pi, math.pi)
     robot_yaw_range: tuple[float, float] = (-math.pi, math.pi)
     extras: dict = field(default_factory=dict)
+    sample_start: Callable[[int, torch.Generator], tuple[torch.Tensor, torch.Tensor]] | None = None
 
     def __post_init__(self):
         if self.movable and self.sample_layout is None:
@@ -602,6 +607,12 @@ def corridor_family(
 #: Free width (m) of a forest column's middle gap under which the team should take a side gap.
 NARROW_GAP = 0.6
 
+#: ``|y|`` range (m) of the payload's start in a forest side lane (``side_start_fraction``):
+#: beside the side gap of a column whose middle gap is narrow, and in line along the strip
+#: (heading within :data:`SIDE_LANE_TILT` rad of 0 or pi) at least 0.25 m clear of the wall.
+SIDE_LANE = (0.7, 1.0)
+SIDE_LANE_TILT = 0.25
+
 
 def forest(
     length: float = 7.2,
@@ -613,6 +624,7 @@ def forest(
     narrow_fraction: float = 0.0,
     goal_spread: float = 0.0,
     start_spread: float = 0.5,
+    side_start_fraction: float = 0.0,
 ) -> TransportScene:
     """A ``length`` x ``width`` strip with sparse trees, redrawn at every reset.
 
@@ -659,6 +671,12 @@ def forest(
     clear of the walls): wider, more of the training episodes meet a narrow column from
     off the centre line, beside a side gap.
 
+    ``side_start_fraction`` (in [0, 1], for training) starts that share of the episodes in
+    a side lane: the payload at ``|y| ~ U(SIDE_LANE)`` (0.7 to 1.0 m) on either side,
+    in line along the strip (heading within 0.25 rad of 0 or pi), so the team meets the
+    first column beside its side gap and drives through it; the rest start as usual.
+    With 0 (the default, and every evaluation) the starts are drawn exactly as before.
+
     Examples:
         >>> layout = forest(narrow_fraction=1.0).sample_layout(500, torch.Generator().manual_seed(0))
         >>> middle_gap = layout[:, 1::2, 1] - layout[:, 0::2, 1] - 2 * 0.2  # [n, columns]
@@ -682,6 +700,12 @@ def forest(
         ValueError: forest: goal_spread must be in [0, 0.8] for a 3.3 m wide strip, got 1.0
         >>> forest(start_spread=0.8).start
         Region(centre=(-1.9, 0.0), half_extent=(0.3, 0.8))
+        >>> centre, heading = forest(side_start_fraction=1.0).sample_start(
+        ...     1000, torch.Generator().manual_seed(0))
+        >>> bool(((centre[:, 1].abs() >= 0.7) & (centre[:, 1].abs() <= 1.0)).all())
+        True
+        >>> bool((torch.sin(heading).abs() <= math.sin(0.25) + 1e-9).all())
+        True
     """
     if columns < 1:
         raise ValueError(f"forest: columns must be >= 1, got {columns}")
@@ -695,6 +719,10 @@ def forest(
         raise ValueError(
             f"forest: goal_spread must be in [0, {spread_max:g}] for a {width:g} m wide strip, "
             f"got {goal_spread}"
+        )
+    if not 0.0 <= side_start_fraction <= 1.0:
+        raise ValueError(
+            f"forest: side_start_fraction must be in [0, 1], got {side_start_fraction}"
         )
     if not 0.0 <= start_spread <= spread_max:
         raise ValueError(
@@ -735,6 +763,23 @@ def forest(
         destination = torch.stack([torch.full_like(goal_y, goal_x), goal_y], -1)
         return SceneLayout(centre=centre, destination=destination)
 
+    start = Region((-1.9, 0.0), (0.3, float(start_spread)))
+    sample_start = None
+    if side_start_fraction > 0:
+        (lane_low, lane_high), tilt = SIDE_LANE, SIDE_LANE_TILT
+
+        def sample_start(k: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+            centre = start.sample(k, generator)
+            heading = (2 * torch.rand(k, generator=generator, dtype=torch.float64) - 1) * math.pi
+            u = torch.rand(k, 5, generator=generator, dtype=torch.float64)
+            side = u[:, 0] < side_start_fraction
+            sign = torch.where(u[:, 2] < 0.5, -1.0, 1.0).double()
+            lane_y = sign * (lane_low + u[:, 1] * (lane_high - lane_low))
+            lane_heading = (2 * u[:, 3] - 1) * tilt + torch.where(u[:, 4] < 0.5, 0.0, math.pi)
+            lane_heading = torch.remainder(lane_heading + math.pi, 2 * math.pi) - math.pi
+            centre[:, 1] = torch.where(side, lane_y, centre[:, 1])
+            return centre, torch.where(side, lane_heading, heading)
+
     first = sample_layout(1, torch.Generator().manual_seed(0))  # the trees are drawn first
     default = (first.centre if isinstance(first, SceneLayout) else first)[0]
     movable = tuple(
@@ -744,7 +789,9 @@ def forest(
     return TransportScene(
         name="forest",
         obstacles=tuple(obstacles),
-        start=Region((-1.9, 0.0), (0.3, float(start_spread))),
+        # a replayed hard start stays in the band the starts are drawn from
+        start=Region(start.centre, (0.3, max(start_spread, SIDE_LANE[1] if sample_start else 0))),
+        sample_start=sample_start,
         destination=(goal_x, 0.0),
         bounds=(-start_room, length + goal_room, -half_w, half_w),
         movable=movable,
@@ -757,6 +804,7 @@ def forest(
             "narrow_fraction": narrow_fraction,
             "goal_spread": goal_spread,
             "start_spread": start_spread,
+            "side_start_fraction": side_start_fraction,
         },
     )
 

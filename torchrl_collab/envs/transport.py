@@ -564,9 +564,14 @@ class TransportEnv(EnvBase):
         scene's uniform draw, part of it replaced by recorded hard starts when the env has
         a hard-start replay, which first records the hard episodes that end here."""
         k, gen = len(ids), self._generator
+        if self.scene.sample_start is None:
+            centre = self.scene.start.sample(k, gen)
+            heading = _uniform((k,), self.scene.heading_range, gen)
+        else:
+            centre, heading = self.scene.sample_start(k, gen)
         fields = {
-            "centre": self.scene.start.sample(k, gen),
-            "heading": _uniform((k,), self.scene.heading_range, gen),
+            "centre": centre,
+            "heading": heading,
             "yaw": _uniform((k, self.n_agents), self.scene.robot_yaw_range, gen),
         }
         if self._movable_names:

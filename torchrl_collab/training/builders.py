@@ -47,7 +47,8 @@ def build_scene(config: TrainConfig) -> TransportScene:
     """``config.scene``, or with ``randomise_scene`` its family (:data:`SCENE_FAMILIES`)
     drawing the config's ranges; the forest with ``forest_narrow_fraction`` of its
     columns drawn with a narrow middle gap, its destinations spread by
-    ``forest_goal_spread`` and its starts by ``forest_start_spread``.
+    ``forest_goal_spread`` and its starts by ``forest_start_spread`` and
+    ``forest_side_starts``.
 
     Examples:
         >>> build_scene(TrainConfig(scene="gate", randomise_scene=True)).name
@@ -60,6 +61,7 @@ def build_scene(config: TrainConfig) -> TransportScene:
             narrow_fraction=config.forest_narrow_fraction,
             goal_spread=config.forest_goal_spread,
             start_spread=config.forest_start_spread,
+            side_start_fraction=config.forest_side_starts,
         )
     if config.randomise_scene:
         return SCENE_FAMILIES[config.scene](**config.scene_family_kwargs())

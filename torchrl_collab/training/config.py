@@ -266,6 +266,14 @@ class TrainConfig:
             "episodes start in (in [0, 0.8]; the paper's 0.5 and every evaluation's)"
         },
     )
+    forest_side_starts: float = field(
+        default=0.0,
+        metadata={
+            "help": "forest: fraction of the training episodes that start in a side lane, in "
+            "line along the strip beside the first column's side gap (in [0, 1]; the "
+            "evaluation starts as the paper's)"
+        },
+    )
     scene_defaults: dict = field(
         default_factory=dict,
         metadata={"cli": False, "help": "the entries of SCENE_DEFAULTS that parse_config applied"},
@@ -543,6 +551,14 @@ class TrainConfig:
         if not 0 <= self.forest_start_spread <= 0.8:
             raise ValueError(
                 f"--forest-start-spread must be in [0, 0.8] m, got {self.forest_start_spread}"
+            )
+        if self.forest_side_starts and self.scene != "forest":
+            raise ValueError(
+                f"--forest-side-starts draws the forest's starts; --scene is {self.scene!r}"
+            )
+        if not 0 <= self.forest_side_starts <= 1:
+            raise ValueError(
+                f"--forest-side-starts must be in [0, 1], got {self.forest_side_starts}"
             )
         if not self.layout_ramp_frames >= 0:
             raise ValueError(f"--layout-ramp-frames must be >= 0, got {self.layout_ramp_frames}")
