@@ -84,6 +84,16 @@ FAMILY_DEFAULTS: dict[str, dict[str, object]] = {
 }
 
 
+#: The forest's training options (:func:`~torchrl_collab.envs.scenes.forest`'s keywords):
+#: field, its value when off, its allowed range, the range's unit, what it draws.
+FOREST_OPTIONS = (
+    ("forest_narrow_fraction", 0.0, (0.0, 1.0), "", "trees"),
+    ("forest_goal_spread", 0.0, (0.0, 0.8), " m", "destinations"),
+    ("forest_start_spread", 0.5, (0.0, 0.8), " m", "starts"),
+    ("forest_side_starts", 0.0, (0.0, 1.0), "", "starts"),
+)
+
+
 @dataclass
 class TrainConfig:
     """Hyperparameters of a training run (defaults: the proposed method on the gate).
@@ -507,7 +517,7 @@ class TrainConfig:
             raise ValueError(
                 f"--hard-start-fraction must be in [0, 1), got {self.hard_start_fraction}"
             )
-        for name in ("gamma", "gae_lambda", "forest_narrow_fraction"):
+        for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"--{_flag(name)} must be in [0, 1], got {getattr(self, name)}")
         self._validate_fixed_shares()
@@ -532,34 +542,7 @@ class TrainConfig:
             raise ValueError(
                 f"--range-rays must be -1 (the scene's default) or >= 0, got {self.range_rays}"
             )
-        if self.forest_narrow_fraction and self.scene != "forest":
-            raise ValueError(
-                f"--forest-narrow-fraction draws the forest's trees; --scene is {self.scene!r}"
-            )
-        if self.forest_goal_spread and self.scene != "forest":
-            raise ValueError(
-                f"--forest-goal-spread draws the forest's destinations; --scene is {self.scene!r}"
-            )
-        if not 0 <= self.forest_goal_spread <= 0.8:
-            raise ValueError(
-                f"--forest-goal-spread must be in [0, 0.8] m, got {self.forest_goal_spread}"
-            )
-        if self.forest_start_spread != 0.5 and self.scene != "forest":
-            raise ValueError(
-                f"--forest-start-spread draws the forest's starts; --scene is {self.scene!r}"
-            )
-        if not 0 <= self.forest_start_spread <= 0.8:
-            raise ValueError(
-                f"--forest-start-spread must be in [0, 0.8] m, got {self.forest_start_spread}"
-            )
-        if self.forest_side_starts and self.scene != "forest":
-            raise ValueError(
-                f"--forest-side-starts draws the forest's starts; --scene is {self.scene!r}"
-            )
-        if not 0 <= self.forest_side_starts <= 1:
-            raise ValueError(
-                f"--forest-side-starts must be in [0, 1], got {self.forest_side_starts}"
-            )
+        self._validate_forest_options()
         if not self.layout_ramp_frames >= 0:
             raise ValueError(f"--layout-ramp-frames must be >= 0, got {self.layout_ramp_frames}")
         ramps = self.forest_narrow_fraction > 0 if self.scene == "forest" else self.randomise_scene
@@ -572,6 +555,20 @@ class TrainConfig:
             )
         self.scene_family_kwargs()  # ranges that cannot be built raise here
         self._validate_collector()
+
+    def _validate_forest_options(self) -> None:
+        """The forest's training options (:data:`FOREST_OPTIONS`): off unless the scene is
+        the forest, and each within its range."""
+        for name, off, (low, high), unit, draws in FOREST_OPTIONS:
+            value = getattr(self, name)
+            if value != off and self.scene != "forest":
+                raise ValueError(
+                    f"--{_flag(name)} draws the forest's {draws}; --scene is {self.scene!r}"
+                )
+            if not low <= value <= high:
+                raise ValueError(
+                    f"--{_flag(name)} must be in [{low:g}, {high:g}]{unit}, got {value}"
+                )
 
     def _validate_fixed_shares(self) -> None:
         """``fixed_shares``: only for the methods with an EI allocator, finite, >= 0, sum 1."""
