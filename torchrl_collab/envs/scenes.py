@@ -607,9 +607,11 @@ def corridor_family(
 #: Free width (m) of a forest column's middle gap under which the team should take a side gap.
 NARROW_GAP = 0.6
 
-#: ``|y|`` range (m) of the payload's start in a forest side lane (``side_start_fraction``):
-#: beside the side gap of a column whose middle gap is narrow, and in line along the strip
-#: (heading within :data:`SIDE_LANE_TILT` rad of 0 or pi) at least 0.25 m clear of the wall.
+#: ``|y|`` range (m) of the payload's start in a forest side lane (``side_start_fraction``),
+#: in line along the strip (heading within :data:`SIDE_LANE_TILT` rad of 0 or pi), at least
+#: 0.25 m clear of the wall. Off the centre line towards a side gap, not yet in it: a narrow
+#: middle column's trees stand at ``|y| <= 0.7`` (their edge at 0.9), so the 0.31 m team
+#: clears such a tree from ``|y| > 1.06`` on, up to 0.35 m further out.
 SIDE_LANE = (0.7, 1.0)
 SIDE_LANE_TILT = 0.25
 
@@ -671,10 +673,11 @@ def forest(
     clear of the walls): wider, more of the training episodes meet a narrow column from
     off the centre line, beside a side gap.
 
-    ``side_start_fraction`` (in [0, 1], for training) starts that share of the episodes in
-    a side lane: the payload at ``|y| ~ U(SIDE_LANE)`` (0.7 to 1.0 m) on either side,
-    in line along the strip (heading within 0.25 rad of 0 or pi), so the team meets the
-    first column beside its side gap and drives through it; the rest start as usual.
+    ``side_start_fraction`` (in [0, 1], for training) starts that share of the episodes
+    towards a side lane: the payload at ``|y| ~ U(SIDE_LANE)`` (0.7 to 1.0 m) on either
+    side, in line along the strip (heading within 0.25 rad of 0 or pi), so the team meets
+    the first column off the centre line, on the side of a side gap (see
+    :data:`SIDE_LANE`); the rest start as usual.
     With 0 (the default, and every evaluation) the starts are drawn exactly as before.
 
     Examples:

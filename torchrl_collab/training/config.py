@@ -279,9 +279,9 @@ class TrainConfig:
     forest_side_starts: float = field(
         default=0.0,
         metadata={
-            "help": "forest: fraction of the training episodes that start in a side lane, in "
-            "line along the strip beside the first column's side gap (in [0, 1]; the "
-            "evaluation starts as the paper's)"
+            "help": "forest: fraction of the training episodes that start towards a side "
+            "lane, |y| in 0.7-1.0 m, in line along the strip (in [0, 1]; the evaluation "
+            "starts as the paper's)"
         },
     )
     scene_defaults: dict = field(
