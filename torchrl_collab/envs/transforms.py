@@ -307,8 +307,9 @@ class OpposingCommandCost(_TeamTerm):
         if position.shape[-2] == 2:  # the paper's team, one pair: a third of the ops below
             link = position.diff(dim=-2)  # [*B, 1, 2]
             along = (command * link).sum(-1)  # [*B, 2]: a_i . (p_2 - p_1)
-            opposed = self._opposed(along[..., :1], along[..., 1:], link)
-            return opposed * self._weight
+            if not self.tolerance:  # the paper's sign test, in the fewest ops
+                return (along.prod(-1, keepdim=True) < self._zero) * self._weight
+            return self._opposed(along[..., :1], along[..., 1:], link) * self._weight
         first, second = self._pair_index(position.shape[-2], position.device)
         # [*B, P, 2]; index_select(-2, i) is position[..., i, :], at less cost (all pairs by
         # broadcasting, [*B, n, n, 2], costs twice as much at n = 2)
