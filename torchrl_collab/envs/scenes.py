@@ -655,7 +655,7 @@ def forest(
     columns (from the same random draws, so ``s = 1`` is the plain call), so that the
     team first learns to move through the plain forest and meets the extra junctions as
     it goes (drawn at 0.25 or 0.5 from the first step, training collapsed: the team
-    learnt to stand).
+    learnt to stand; ramped in at 0.25 over 6M frames, it collapsed later).
 
     ``goal_spread`` (m, for training) draws each layout's destination at
     ``y ~ U(-goal_spread, goal_spread)`` beyond the trees instead of on the centre line,
@@ -671,7 +671,7 @@ def forest(
     strip, ``y ~ U(-start_spread, start_spread)`` (0.5, the default and every evaluation;
     for training up to ``width / 2 - 0.85``, 0.8 m, so that the team in any heading starts
     clear of the walls): wider, more of the training episodes meet a narrow column from
-    off the centre line, beside a side gap.
+    off the centre line, nearer a side gap.
 
     ``side_start_fraction`` (in [0, 1], for training) starts that share of the episodes
     towards a side lane: the payload at ``|y| ~ U(SIDE_LANE)`` (0.7 to 1.0 m) on either
