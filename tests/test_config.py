@@ -563,6 +563,7 @@ CHECKS = {
     "forest_goal_spread": lambda b, v: _check_forest_goal_spread(),
     "forest_start_spread": lambda b, v: _check_forest_start_spread(),
     "forest_side_starts": lambda b, v: _check_forest_side_starts(),
+    "waypoints": lambda b, v: _check_waypoints(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
 
@@ -584,6 +585,21 @@ def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFA
     return all(
         build_allocator(dataclasses.replace(config, method=m), 2).inner.time_aware
         for m in ("safe_happo", "macpo")
+    )
+
+
+def _check_waypoints():  # the forest only; the evaluation observes them too
+    from torchrl_collab.training import build_env
+
+    config = TrainConfig(scene="forest", waypoints=True, num_envs=2, num_threads=1)
+    env = build_env(config)
+    with pytest.raises(ValueError, match="--waypoints reads the forest's gap planner"):
+        TrainConfig(scene="gate", waypoints=True)
+    trained = env.base_env.observation_spec["agents", "observation"].shape[-1]
+    plain = build_env(TrainConfig(scene="forest", num_envs=2, num_threads=1)).base_env
+    return (
+        env.base_env.waypoints
+        and trained == plain.observation_spec["agents", "observation"].shape[-1] + 2 * 4
     )
 
 
@@ -720,6 +736,7 @@ def test_every_field_has_a_check():
         "forest_goal_spread",  # the forest only: checked on its own config
         "forest_start_spread",  # the forest only: checked on its own config
         "forest_side_starts",  # the forest only: checked on its own config
+        "waypoints",  # the forest only: checked on its own config
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
         "allocator_time_aware",  # excludes allocator_detrend: checked on its own config

@@ -44,9 +44,11 @@ from torchrl_collab.envs.transforms import (
     OpposingCommandCost,
 )
 from torchrl_collab.envs.transport import ROBOT_FEATURES, ROBOTS, TransportEnv
+from torchrl_collab.envs.waypoints import ForestGapPlanner
 
 __all__ = [
     "ClearanceCost",
+    "ForestGapPlanner",
     "HardStartReplay",
     "LayoutRamp",
     "CollisionCost",

@@ -55,6 +55,7 @@ from torchrl_collab.envs.team import (
     TEAM_BIT,
     RobotSpec,
 )
+from torchrl_collab.envs.waypoints import ForestGapPlanner
 
 WALL_THICKNESS = 0.1
 #: A gate must be wider than one robot (the default Go2-sized base: 0.31 m).
@@ -138,6 +139,10 @@ class TransportScene:
             payload's initial positions and headings, drawn instead of from ``start`` and
             ``heading_range`` (``None``: those; ``start`` still bounds a replayed hard
             start).
+        waypoint_planner: what ``TransportEnv(waypoints=True)`` reads the next waypoints
+            from, with ``plan(trees [k, M, 2], destination [k, 2])`` at each placement and
+            ``waypoints(plan, payload_position [B, 2]) -> [B, 2, 2]`` at each step
+            (:class:`~torchrl_collab.envs.waypoints.ForestGapPlanner`; ``None``: none).
     """
 
     name: str
@@ -152,6 +157,7 @@ class TransportScene:
     robot_yaw_range: tuple[float, float] = (-math.pi, math.pi)
     extras: dict = field(default_factory=dict)
     sample_start: Callable[[int, torch.Generator], tuple[torch.Tensor, torch.Tensor]] | None = None
+    waypoint_planner: ForestGapPlanner | None = None
 
     def __post_init__(self):
         if self.movable and self.sample_layout is None:
@@ -795,6 +801,7 @@ def forest(
         # a replayed hard start stays in the band the starts are drawn from
         start=Region(start.centre, (0.3, max(start_spread, SIDE_LANE[1] if sample_start else 0))),
         sample_start=sample_start,
+        waypoint_planner=ForestGapPlanner(columns, tree_radius, half_w, min_gap=NARROW_GAP),
         destination=(goal_x, 0.0),
         bounds=(-start_room, length + goal_room, -half_w, half_w),
         movable=movable,

@@ -86,7 +86,8 @@ class TransportEnv(EnvBase):
     transforms (:mod:`torchrl_collab.envs.transforms`), and
     :func:`~torchrl_collab.envs.make_env` composes them.
 
-    Layout (``B = num_envs``, ``n = n_agents``, ``F = 15 + range_rays``):
+    Layout (``B = num_envs``, ``n = n_agents``, ``F = 15 + range_rays``, 4 more with
+    ``waypoints``):
 
     - ``("agents", "action")``: ``[B, n, 3]``, body-frame target ``(vx, vy, yaw
       rate)`` in m/s and rad/s, bounded by the action spec (each robot's own
@@ -107,6 +108,10 @@ class TransportEnv(EnvBase):
       horizontal, cast against the obstacles once per step
       (:class:`~torchrl_collab.envs.ranging.PlanarRangeFinders`): the same values as in
       the observation blocks.
+    - With ``waypoints=True``: ``"waypoints"`` ``[B, 2, 2]``, the next two gaps (x, y) in m
+      of the scene's planned path from the payload's position (the forest's
+      :class:`~torchrl_collab.envs.waypoints.ForestGapPlanner`), also the last four
+      features of every observation block (after the range readings), in the world frame.
     - ``"state"``: ``[B, n * F + 5]``: every robot's block in robot order, the
       payload's ``(x, y, cos yaw, sin yaw)`` and the elapsed fraction of the
       step limit (truncation is then predictable for a critic).
@@ -177,6 +182,10 @@ class TransportEnv(EnvBase):
             (a robot's platform turns freely, so with body-frame rays a robot facing back
             sees the way ahead on its rear rays; world-frame rays show a scene the same
             way to every robot, whatever its heading).
+        waypoints: also observe the next two waypoints of the scene's planner (its
+            ``waypoint_planner``; the forest's picks one gap a column, the path of least
+            lateral travel through gaps at least 0.6 m wide): a global planner's decision
+            at each junction, which the policy then follows with its own sensing.
         contact_positions: also report where each collision point touched (one more
             contact sensor per point, ``data="pos"``, read from the recorded substeps).
         clearance: also report each robot's and the payload's distance to the nearest
@@ -232,6 +241,7 @@ class TransportEnv(EnvBase):
         range_rays: int | None = None,
         range_cutoff: float = 3.0,
         range_frame: str = "body",
+        waypoints: bool = False,
         contact_positions: bool = False,
         clearance: bool = False,
         clearance_cutoff: float = 1.0,
@@ -275,6 +285,12 @@ class TransportEnv(EnvBase):
             )
         if not clearance_cutoff > 0:
             raise ValueError(f"clearance_cutoff must be > 0, got {clearance_cutoff}")
+        self.waypoints = bool(waypoints)
+        if self.waypoints and self.scene.waypoint_planner is None:
+            raise ValueError(
+                "waypoints=True needs a scene with a waypoint planner (the forest's "
+                f"ForestGapPlanner), got scene {self.scene.name!r}"
+            )
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.num_envs = num_envs
         self.n_agents = self.team.n_robots
@@ -437,7 +453,10 @@ class TransportEnv(EnvBase):
         # robot i's observation lists robots i, i+1, ..., i-1: blocks.index_select(1, _cyclic)
         # holds them row after row ([B, n * n, F], viewed as [B, n, n * F])
         self._cyclic = ((torch.arange(n)[:, None] + torch.arange(n)[None, :]) % n).reshape(-1)
-        self._features = len(ROBOT_FEATURES) + self.range_rays
+        self._features = len(ROBOT_FEATURES) + self.range_rays + 4 * self.waypoints
+        if self.waypoints:  # the planner's tables of each env's layout, redrawn at placement
+            planner, trees = self.scene.waypoint_planner, self._geom_pos[:, self._movable_ids, :2]
+            self._plan = planner.plan(trees, self._destination)
 
     def _make_specs(self):
         B, n, F = self.num_envs, self.n_agents, self._features
@@ -484,6 +503,8 @@ class TransportEnv(EnvBase):
             shape=(B,),
             device=dev,
         )
+        if self.waypoints:
+            self.observation_spec["waypoints"] = Unbounded((B, 2, 2), device=dev)
         self.action_spec = Composite(
             agents=Composite(
                 action=Bounded(-high.expand(B, n, 3), high.expand(B, n, 3), (B, n, 3), device=dev),
@@ -614,6 +635,10 @@ class TransportEnv(EnvBase):
             self._expanded("geom_quat")[rows, geoms] = quat
         if layout.destination is not None:
             self._destination[ids] = layout.destination.to(torch.float32)
+        if self.waypoints:
+            self._plan[ids] = self.scene.waypoint_planner.plan(
+                layout.centre, self._destination[ids]
+            )
         self._obstacles.place(
             ids, self._movable_columns, layout.centre, layout.half_size, layout.yaw
         )
@@ -759,6 +784,9 @@ class TransportEnv(EnvBase):
             )
             ranges = self._ranges.clone()
             parts.append(ranges)
+        if self.waypoints:
+            waypoints = self.scene.waypoint_planner.waypoints(self._plan, payload[:, :2])
+            parts.append(waypoints.view(B, 1, 4).expand(B, n, 4))
         blocks = torch.cat(parts, -1)  # [B, n, F]
         observation = blocks.index_select(1, self._cyclic).view(B, n, -1)
         elapsed = self._step_count.to(torch.float32) / self._max_steps_float
@@ -790,6 +818,8 @@ class TransportEnv(EnvBase):
             "destination": self._destination.clone(),
             "step_count": self._step_count,
         }
+        if self.waypoints:
+            out["waypoints"] = waypoints
         if reset_ids is None:
             arrived = (
                 torch.linalg.vector_norm(payload_position - self._destination, dim=-1, keepdim=True)

@@ -151,6 +151,7 @@ class TransportEnvAdapter(EnvAdapter):
                 "team": self.base_env.team,
                 "range_rays": self.base_env.range_rays,
                 "range_frame": self.base_env.range_frame,
+                "waypoints": self.base_env.waypoints,
             },
         )
 

@@ -71,16 +71,20 @@ def build_scene(config: TrainConfig) -> TransportScene:
 def sensing_kwargs(config: TrainConfig) -> dict:
     """What the robots of ``config`` sense, as env keyword arguments: ``range_rays``
     resolved against the training scene, so an evaluation on another scene observes the
-    same features, and the rays' ``range_frame`` when the robots have rays.
+    same features, the rays' ``range_frame`` when the robots have rays, and
+    ``waypoints`` when they observe the planner's.
 
     Examples:
         >>> sensing_kwargs(TrainConfig(scene="forest")), sensing_kwargs(TrainConfig())
         ({'range_rays': 24, 'range_frame': 'body'}, {'range_rays': 0})
         >>> sensing_kwargs(TrainConfig(scene="forest", range_frame="world"))["range_frame"]
         'world'
+        >>> sensing_kwargs(TrainConfig(scene="forest", waypoints=True))["waypoints"]
+        True
     """
     rays = config.range_rays if config.range_rays >= 0 else make_scene(config.scene).range_rays
-    return {"range_rays": rays, "range_frame": config.range_frame} if rays else {"range_rays": 0}
+    sensed = {"range_rays": rays, "range_frame": config.range_frame} if rays else {"range_rays": 0}
+    return {**sensed, "waypoints": True} if config.waypoints else sensed
 
 
 def build_env(

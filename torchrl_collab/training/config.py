@@ -217,6 +217,14 @@ class TrainConfig:
             "the robot), or 'world', the world's +x (every robot sees the scene the same way)"
         },
     )
+    waypoints: bool = field(
+        default=False,
+        metadata={
+            "help": "append the next two waypoints of the scene's planner to each robot's "
+            "observation (the forest only: one gap a column, the path of least lateral "
+            "travel through gaps at least 0.6 m wide; torchrl_collab.envs.ForestGapPlanner)"
+        },
+    )
     randomise_scene: bool = field(
         default=False,
         metadata={
@@ -543,6 +551,11 @@ class TrainConfig:
                 f"--range-rays must be -1 (the scene's default) or >= 0, got {self.range_rays}"
             )
         self._validate_forest_options()
+        if self.waypoints and self.scene != "forest":
+            raise ValueError(
+                "--waypoints reads the forest's gap planner (the only scene with one); "
+                f"--scene is {self.scene!r}"
+            )
         if not self.layout_ramp_frames >= 0:
             raise ValueError(f"--layout-ramp-frames must be >= 0, got {self.layout_ramp_frames}")
         ramps = self.forest_narrow_fraction > 0 if self.scene == "forest" else self.randomise_scene
