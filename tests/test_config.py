@@ -564,6 +564,7 @@ CHECKS = {
     "forest_start_spread": lambda b, v: _check_forest_start_spread(),
     "forest_side_starts": lambda b, v: _check_forest_side_starts(),
     "waypoints": lambda b, v: _check_waypoints(),
+    "forest_path_starts": lambda b, v: _check_forest_path_starts(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
 
@@ -586,6 +587,14 @@ def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFA
         build_allocator(dataclasses.replace(config, method=m), 2).inner.time_aware
         for m in ("safe_happo", "macpo")
     )
+
+
+def _check_forest_path_starts():  # the forest only, training only
+    from torchrl_collab.training import build_env
+
+    config = TrainConfig(scene="forest", forest_path_starts=0.4, num_envs=2, num_threads=1)
+    pool = build_env(config).base_env.path_starts
+    return pool is not None and pool.settings.fraction == 0.4
 
 
 def _check_waypoints():  # the forest only; the evaluation observes them too
@@ -737,6 +746,7 @@ def test_every_field_has_a_check():
         "forest_start_spread",  # the forest only: checked on its own config
         "forest_side_starts",  # the forest only: checked on its own config
         "waypoints",  # the forest only: checked on its own config
+        "forest_path_starts",  # the forest only: checked on its own config
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
         "allocator_time_aware",  # excludes allocator_detrend: checked on its own config

@@ -67,3 +67,68 @@ def test_a_wall_of_trees_blocks_and_an_open_column_lets_the_team_through():
 def test_a_margin_that_is_no_margin_is_refused():
     with pytest.raises(ValueError, match="margin must be > 0"):
         strip_passable(torch.zeros(1, 2, 2), margin=0.0)
+
+
+def test_a_found_path_is_a_chain_of_free_poses_one_grid_step_apart_from_end_to_end():
+    from torchrl_collab.envs.passability import strip_paths
+    from torchrl_collab.envs.scenes import forest
+
+    trees = forest(narrow_fraction=1.0).sample_layout(6, torch.Generator().manual_seed(2))
+    margin = 0.05
+    for layout, path in zip(trees, strip_paths(trees, margin=margin), strict=True):
+        assert len(path) > 0
+        assert path[0, 0] == pytest.approx(-1.2) and path[-1, 0] == pytest.approx(8.0, abs=0.1)
+        step = (path[1:] - path[:-1]).abs()
+        dtheta = torch.minimum(step[:, 2], math.pi - step[:, 2])  # headings wrap at pi
+        moved = torch.stack([step[:, 0] > 1e-6, step[:, 1] > 1e-6, dtheta > 1e-6], -1)
+        assert bool((moved.sum(-1) == 1).all())  # one coordinate at a time
+        assert float(step[:, :2].max()) <= 2 * margin + 1e-6
+        for x, y, th in path.tolist():  # each pose keeps the margin (pose by pose)
+            free = free_poses(
+                layout[None].float(),
+                0.2,
+                1.65,
+                torch.tensor([x]),
+                torch.tensor([y]),
+                torch.tensor([th]),
+                HALF,
+                margin - 1e-4,
+            )
+            assert bool(free.all()), (x, y, th)
+
+
+def test_path_starts_put_a_share_of_the_team_on_a_way_round_a_narrow_junction():
+    from torchrl_collab.envs import PathStarts, make_env
+
+    env = make_env(
+        "forest", num_envs=200, seed=0, path_starts=PathStarts(0.5, layouts=300), clearance=True
+    )
+    td = env.reset()
+    base = env.base_env
+    trees = base.obstacle_layout
+    pairs = trees[..., 1].reshape(200, -1, 2)
+    narrowest = ((pairs[..., 1] - pairs[..., 0]).abs() - 0.4).min(-1).values
+    moved = td["payload", "position"][:, 0] > -1.2  # beyond the start region
+    assert 0.25 < float(moved.double().mean()) < 0.55  # a share of about half, some on the way in
+    assert bool((narrowest[moved] < 0.5).all())  # in the pool's layouts
+    clear = torch.minimum(
+        td["agents", "clearance"].squeeze(-1).amin(-1), td["payload", "clearance"][:, 0]
+    )
+    assert float(clear[moved].min()) > 0.05  # the motion's 0.1 m, less the robots' 0.1 rad
+    assert td["agents", "collision"].sum() == 0
+    again = make_env("forest", num_envs=200, seed=0, path_starts=PathStarts(0.5, layouts=300))
+    assert torch.equal(again.reset()["payload", "position"], td["payload", "position"])
+
+
+def test_path_starts_need_the_forest_and_a_fraction_below_one():
+    from torchrl_collab.envs import PathStarts, TransportEnv
+    from torchrl_collab.training import TrainConfig
+
+    with pytest.raises(ValueError, match="PathStarts needs the forest"):
+        TransportEnv("gate", num_envs=1, path_starts=PathStarts(0.2))
+    with pytest.raises(ValueError, match="fraction must lie in"):
+        PathStarts(1.0)
+    with pytest.raises(ValueError, match="--forest-path-starts draws the forest"):
+        TrainConfig(scene="gate", forest_path_starts=0.2)
+    with pytest.raises(ValueError, match=r"--forest-path-starts must be in \[0, 0.9\]"):
+        TrainConfig(scene="forest", forest_path_starts=0.95)

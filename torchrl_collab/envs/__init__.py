@@ -23,7 +23,7 @@ from torchrl_collab.envs.scenes import (
     gate_narrow,
     make_scene,
 )
-from torchrl_collab.envs.starts import HardStartReplay
+from torchrl_collab.envs.starts import HardStartReplay, PathStarts
 from torchrl_collab.envs.team import (
     CART,
     SLOW_ROBOT,
@@ -50,6 +50,7 @@ __all__ = [
     "ClearanceCost",
     "ForestGapPlanner",
     "HardStartReplay",
+    "PathStarts",
     "LayoutRamp",
     "CollisionCost",
     "CostPenalty",

@@ -73,15 +73,8 @@ def reachable_end(free: torch.Tensor, max_sweeps: int | None = None) -> torch.Te
     """
     reach = torch.zeros_like(free)
     reach[:, 0] = free[:, 0]
-    limit = max_sweeps or 4 * sum(free.shape[1:])
-    for sweep in range(limit):
-        grown = reach.clone()
-        grown[:, 1:] |= reach[:, :-1]
-        grown[:, :-1] |= reach[:, 1:]
-        grown[:, :, 1:] |= reach[:, :, :-1]
-        grown[:, :, :-1] |= reach[:, :, 1:]
-        grown |= reach.roll(1, 3) | reach.roll(-1, 3)
-        grown &= free
+    for sweep in range(max_sweeps or 4 * sum(free.shape[1:])):
+        grown = _grow(reach, free)
         if sweep % 8 == 7 and (torch.equal(grown, reach) or bool(grown[:, -1].any((1, 2)).all())):
             reach = grown
             break
@@ -131,3 +124,137 @@ def strip_passable(
         free = free_poses(part, tree_radius, half_width, xs, ys, headings, half_extent, margin)
         out.append(reachable_end(free))
     return torch.cat(out)
+
+
+def _grow(reach: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """``reach`` and its free neighbours one grid step away (the heading wrapping round)."""
+    grown = reach.clone()
+    grown[:, 1:] |= reach[:, :-1]
+    grown[:, :-1] |= reach[:, 1:]
+    grown[:, :, 1:] |= reach[:, :, :-1]
+    grown[:, :, :-1] |= reach[:, :, 1:]
+    grown |= reach.roll(1, 3) | reach.roll(-1, 3)
+    return grown & free
+
+
+def search_distances(free: torch.Tensor, max_sweeps: int | None = None) -> torch.Tensor:
+    """``[B, X, Y, H]`` int32: the number of grid steps from the first x-slice of ``free``
+    to each free pose (-1 where none reaches), by the sweeps of :func:`reachable_end`, which
+    stop once every layout reaches its last x-slice (or nothing grows).
+
+    Examples:
+        >>> free = torch.ones(1, 3, 2, 1, dtype=torch.bool)
+        >>> free[0, 1, 0] = False  # a tree at the middle x, bottom row
+        >>> search_distances(free)[0, :, :, 0].tolist()  # stops once the last x is reached
+        [[0, 0], [-1, 1], [-1, 2]]
+    """
+    reach = torch.zeros_like(free)
+    reach[:, 0] = free[:, 0]
+    dist = torch.full(free.shape, -1, dtype=torch.int32)
+    dist[:, 0][free[:, 0]] = 0
+    for sweep in range(max_sweeps or 4 * sum(free.shape[1:])):
+        grown = _grow(reach, free)
+        new = grown & ~reach
+        if not bool(new.any()):
+            break
+        dist[new] = sweep + 1
+        reach = grown
+        if bool(reach[:, -1].any((1, 2)).all()):
+            break
+    return dist
+
+
+def backtrack(dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The shortest grid path of each layout, from the first x-slice to the nearest pose of
+    the last: ``cells`` ``[B, L, 3]`` (x, y, heading indices, start first, padded with the
+    end) and ``length`` ``[B]`` (0 where the end is not reached), from ``dist``
+    (:func:`search_distances`). Each step goes to a neighbour one step nearer the start.
+
+    Examples:
+        >>> free = torch.ones(1, 3, 2, 1, dtype=torch.bool)
+        >>> free[0, 1, 0] = False
+        >>> cells, length = backtrack(search_distances(free))
+        >>> length.tolist(), cells[0, :, :2].tolist()
+        ([3], [[0, 1], [1, 1], [2, 1]])
+    """
+    B, X, Y, H = dist.shape
+    end = dist[:, -1].reshape(B, -1)
+    masked = torch.where(end >= 0, end, torch.iinfo(torch.int32).max)
+    best = masked.argmin(-1)
+    reached = end.gather(1, best[:, None]).squeeze(1) >= 0
+    i = torch.full((B,), X - 1)
+    j, h = best // H, best % H
+    d = torch.where(reached, dist[torch.arange(B), i, j, h], 0)
+    steps = int(d.max()) if B else 0
+    cells = torch.empty(B, steps + 1, 3, dtype=torch.long)
+    rows = torch.arange(B)
+    moves = torch.tensor([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]])
+    for t in range(steps, -1, -1):  # walk back from the end; shorter paths wait at the start
+        cells[:, t] = torch.stack([i, j, h], -1)
+        if t == 0:
+            break
+        ni = (i[:, None] + moves[:, 0]).clamp(0, X - 1)
+        nj = (j[:, None] + moves[:, 1]).clamp(0, Y - 1)
+        nh = (h[:, None] + moves[:, 2]) % H
+        nd = dist[rows[:, None], ni, nj, nh]  # [B, 6]
+        step = (nd == (d - 1)[:, None]) & (d > 0)[:, None]
+        k = step.to(torch.int8).argmax(-1)
+        move = step.any(-1)
+        i = torch.where(move, ni[rows, k], i)
+        j = torch.where(move, nj[rows, k], j)
+        h = torch.where(move, nh[rows, k], h)
+        d = torch.where(move, d - 1, d)
+    # a path of d steps sits at the end of the [steps + 1] rows: shift it to the front
+    length = torch.where(
+        reached, dist[rows, cells[:, -1, 0], cells[:, -1, 1], cells[:, -1, 2]] + 1, 0
+    )
+    offset = (steps + 1 - length).clamp(max=steps)
+    index = (torch.arange(steps + 1)[None] + offset[:, None]).clamp(max=steps)
+    return cells.gather(1, index[..., None].expand(-1, -1, 3)), length
+
+
+def strip_paths(
+    trees: torch.Tensor,
+    *,
+    tree_radius: float = 0.2,
+    half_width: float = 1.65,
+    x_range: tuple[float, float] = (-1.2, 8.0),
+    half_extent: tuple[float, float] = (0.95, 0.165),
+    margin: float = 0.05,
+    chunk: int = 25,
+) -> list[torch.Tensor]:
+    """For each layout of ``trees`` ``[B, K, 2]``, a collision-free motion of the team's
+    rectangle through the strip as poses ``[L, 3]`` (x, y, heading in ``[0, pi)``; m, rad),
+    one grid step apart and each keeping ``margin`` (see :func:`strip_passable`), from
+    ``x_range[0]`` to ``x_range[1]``; an empty ``[0, 3]`` tensor where there is none.
+
+    Examples:
+        >>> trees = torch.tensor([[[4.0, 0.3], [4.0, -0.3]]])  # the middle shut: a side way
+        >>> path = strip_paths(trees, margin=0.05)[0]
+        >>> bool(path[0, 0] < 0 and path[-1, 0] > 7.9), bool(path[:, 1].abs().max() > 0.6)
+        (True, True)
+    """
+    if not margin > 0:
+        raise ValueError(f"strip_paths: margin must be > 0, got {margin}")
+    step = 2 * margin
+    xs = torch.arange(x_range[0], x_range[1] + 1e-9, step, dtype=torch.float64)
+    ys = torch.arange(-half_width, half_width + 1e-9, step, dtype=torch.float64)
+    n_headings = math.ceil(math.pi / (step / math.hypot(*half_extent)))
+    headings = torch.arange(n_headings, dtype=torch.float64) * (math.pi / n_headings)
+    out = []
+    for part in trees.to(torch.float32).split(chunk):
+        free = free_poses(
+            part,
+            tree_radius,
+            half_width,
+            xs.float(),
+            ys.float(),
+            headings.float(),
+            half_extent,
+            margin,
+        )
+        cells, length = backtrack(search_distances(free))
+        for c, n in zip(cells, length.tolist(), strict=True):
+            c = c[:n]
+            out.append(torch.stack([xs[c[:, 0]], ys[c[:, 1]], headings[c[:, 2]]], -1))
+    return out

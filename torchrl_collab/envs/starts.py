@@ -17,6 +17,9 @@ A start is a :class:`~tensordict.TensorDict` of batch ``[k]``: ``"centre"`` ``[k
 and for scenes with movable obstacles their ``"layout"`` (the fields of
 :class:`~torchrl_collab.envs.scenes.SceneLayout` that the scene draws), which a replayed
 start keeps exactly.
+
+:class:`PathStarts` is the forest's other curriculum: a share of the resets starts part of
+the way along a collision-free motion round a narrow junction, in that layout.
 """
 
 from __future__ import annotations
@@ -174,3 +177,123 @@ def _into(angle: torch.Tensor, interval: tuple[float, float]) -> torch.Tensor:
     if high - low >= 2 * math.pi - 1e-9:
         return low + torch.remainder(angle - low, 2 * math.pi)
     return angle.clamp(low, high)
+
+
+@dataclass(frozen=True)
+class PathStarts:
+    """Settings of a reverse curriculum along known ways through the forest's junctions.
+
+    The forest's policies never leave the centre line where a column's middle gap is too
+    narrow, although every layout has a way round it (README, *Every one of those layouts
+    can be passed*). :class:`PathStartPool` draws ``layouts`` forest layouts, keeps those
+    whose narrowest middle gap is under ``narrow`` m, finds a collision-free motion of the
+    team through each (:func:`~torchrl_collab.envs.passability.strip_paths`, keeping
+    ``margin`` m from the trees and walls) and replaces a ``fraction`` of the training resets
+    by a pose on one of those motions, in its layout: the team then starts part of the
+    way round a junction, and learns the rest of the way from there (starts near the goal
+    first: reverse curriculum generation, Florensa et al., CoRL 2017).
+
+    Examples:
+        >>> PathStarts(0.2).margin
+        0.1
+        >>> PathStarts(1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: PathStarts: fraction must lie in [0, 1), got 1.0
+    """
+
+    fraction: float
+    layouts: int = 2000
+    narrow: float = 0.5
+    margin: float = 0.1
+
+    def __post_init__(self):
+        if not 0.0 <= self.fraction < 1.0:
+            raise ValueError(f"PathStarts: fraction must lie in [0, 1), got {self.fraction}")
+        if self.layouts < 1:
+            raise ValueError(f"PathStarts: layouts must be >= 1, got {self.layouts}")
+        if not self.margin > 0:
+            raise ValueError(f"PathStarts: margin must be > 0, got {self.margin}")
+
+
+class PathStartPool:
+    """The poses :class:`PathStarts` draws from, for a forest ``scene``: built on the first
+    :meth:`draw` (a few seconds: one pose search per kept layout), from ``generator``.
+
+    Args:
+        settings: the :class:`PathStarts`.
+        scene: a forest (:func:`~torchrl_collab.envs.scenes.forest`).
+    """
+
+    def __init__(self, settings: PathStarts, scene):
+        if "tree_radius" not in scene.extras:
+            raise ValueError(f"PathStarts needs the forest, got scene {scene.name!r}")
+        self.settings, self.scene = settings, scene
+        self.layouts: TensorDict | None = None  # [M] kept layouts
+        self.poses: torch.Tensor | None = None  # [P, 3] every motion's poses, end to end
+        self.owner: torch.Tensor | None = None  # [P] the layout of each pose
+
+    def build(self, generator: torch.Generator) -> None:
+        from torchrl_collab.envs.passability import strip_paths
+        from torchrl_collab.envs.scenes import SceneLayout
+
+        s, extras = self.settings, self.scene.extras
+        drawn = self.scene.sample_layout(s.layouts, generator)
+        if isinstance(drawn, torch.Tensor):
+            drawn = SceneLayout(centre=drawn)
+        fields = TensorDict({f: v for f, v in vars(drawn).items() if v is not None}, [s.layouts])
+        trees, r = fields["centre"], extras["tree_radius"]
+        pairs = trees[..., 1].reshape(s.layouts, -1, 2)
+        narrowest = ((pairs[..., 1] - pairs[..., 0]).abs() - 2 * r).min(-1).values
+        kept = fields[narrowest < s.narrow]
+        last_tree = kept["centre"][..., 0].amax(-1)
+        paths = strip_paths(
+            kept["centre"],
+            tree_radius=r,
+            half_width=extras["forest_width"] / 2,
+            margin=s.margin,
+        )
+        poses, owner = [], []
+        for m, path in enumerate(paths):
+            path = path[path[:, 0] <= last_tree[m] + 0.5]  # something left to do
+            poses.append(path)
+            owner.append(torch.full((len(path),), m))
+        self.layouts = kept
+        self.poses, self.owner = torch.cat(poses), torch.cat(owner)
+
+    def __len__(self) -> int:
+        return 0 if self.poses is None else len(self.poses)
+
+    def draw(
+        self, fresh: TensorDict, generator: torch.Generator
+    ) -> tuple[TensorDict, torch.Tensor]:
+        """``fresh`` with each start replaced, with probability ``fraction``, by a pose drawn
+        uniformly over the pool's motions (either end of the team first, the robots facing
+        along the rod), in its layout; and which were replaced, ``[k]`` bool."""
+        k = fresh.batch_size[0]
+        replaced = torch.zeros(k, dtype=torch.bool)
+        if self.settings.fraction == 0:
+            return fresh, replaced
+        if self.poses is None:
+            self.build(generator)
+        replaced = torch.rand(k, generator=generator) < self.settings.fraction
+        m = int(replaced.sum())
+        if not m or not len(self):
+            return fresh, torch.zeros(k, dtype=torch.bool)
+        index = torch.randint(len(self.poses), (m,), generator=generator)
+        pose = self.poses[index]
+        flip = torch.rand(m, generator=generator, dtype=torch.float64) < 0.5
+        heading = _into(pose[:, 2] + math.pi * flip, (-math.pi, math.pi))
+        out = fresh.clone()
+        chosen = out[replaced]
+        chosen["centre"] = pose[:, :2].to(fresh["centre"].dtype)
+        chosen["heading"] = heading.to(fresh["heading"].dtype)
+        # the robots in line with the rod (either way round, within 0.1 rad): the motion's
+        # clearance is the team's in line, and a robot turned across it is 0.7 m wide
+        n = fresh["yaw"].shape[-1]
+        u = torch.rand(m, n, 2, generator=generator, dtype=torch.float64)
+        yaw = heading[:, None] + math.pi * (u[..., 0] < 0.5) + 0.1 * (2 * u[..., 1] - 1)
+        chosen["yaw"] = _into(yaw, (-math.pi, math.pi)).to(fresh["yaw"].dtype)
+        chosen["layout"] = self.layouts[self.owner[index]].to(fresh["layout"]["centre"].dtype)
+        out[replaced] = chosen
+        return out, replaced

@@ -30,7 +30,7 @@ from torchrl_collab.envs.controllers import (
 from torchrl_collab.envs.curriculum import LayoutRamp
 from torchrl_collab.envs.ranging import PlanarRangeFinders
 from torchrl_collab.envs.scenes import ObstacleGeometry, SceneLayout, TransportScene, make_scene
-from torchrl_collab.envs.starts import HardStartBuffer, HardStartReplay
+from torchrl_collab.envs.starts import HardStartBuffer, HardStartReplay, PathStartPool, PathStarts
 from torchrl_collab.envs.team import (
     PlanarTeamModel,
     TeamSpec,
@@ -199,6 +199,10 @@ class TransportEnv(EnvBase):
             resets from the starts of episodes that touched an obstacle or passed near one,
             or with its ``timeouts`` reached the step limit without arriving (``None``:
             every start uniform).
+        path_starts: a training-time curriculum for the forest,
+            :class:`~torchrl_collab.envs.starts.PathStarts`: draw a share of the resets at
+            poses along collision-free ways round the narrow junctions of drawn layouts
+            (``None``: none).
         layout_ramp: a training-time curriculum for a scene family,
             :class:`~torchrl_collab.envs.curriculum.LayoutRamp`: draw the layouts on the
             middle ``layout_ramp.spread(steps_taken)`` of the family's ranges (``None``:
@@ -246,6 +250,7 @@ class TransportEnv(EnvBase):
         clearance: bool = False,
         clearance_cutoff: float = 1.0,
         hard_starts: HardStartReplay | None = None,
+        path_starts: PathStarts | None = None,
         layout_ramp: LayoutRamp | None = None,
         steps_taken: int = 0,
     ):
@@ -314,6 +319,13 @@ class TransportEnv(EnvBase):
             )
             if hard_starts is not None
             else None
+        )
+        if path_starts is not None and not isinstance(path_starts, PathStarts):
+            raise ValueError(
+                f"path_starts must be None or a PathStarts, got {type(path_starts).__name__}"
+            )
+        self.path_starts = (
+            PathStartPool(path_starts, self.scene) if path_starts is not None else None
         )
         if layout_ramp is not None:
             if not isinstance(layout_ramp, LayoutRamp):
@@ -607,6 +619,8 @@ class TransportEnv(EnvBase):
                 {f: v for f, v in vars(layout).items() if v is not None}, batch_size=[k]
             )
         start = TensorDict(fields, batch_size=[k])
+        if self.path_starts is not None:
+            start, _ = self.path_starts.draw(start, gen)
         if self.hard_starts is None:
             return start
         if self._start is None:  # the first reset places every simulation

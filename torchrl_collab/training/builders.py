@@ -25,7 +25,7 @@ from torchrl_collab.envs import make_env
 from torchrl_collab.envs.controllers import LEGGED_TRACKING, PlanarVelocityController
 from torchrl_collab.envs.curriculum import LayoutRamp
 from torchrl_collab.envs.scenes import SCENE_FAMILIES, TransportScene, forest, make_scene
-from torchrl_collab.envs.starts import HardStartReplay
+from torchrl_collab.envs.starts import HardStartReplay, PathStarts
 from torchrl_collab.envs.team import make_team
 from torchrl_collab.envs.transport import ROBOT_FEATURES
 from torchrl_collab.modules import make_agent_actors, make_critic
@@ -112,6 +112,8 @@ def build_env(
             clearance=config.hard_start_clearance,
             timeouts=config.hard_start_timeouts,
         )
+    if config.forest_path_starts:
+        extra["path_starts"] = PathStarts(config.forest_path_starts)
     if config.layout_ramp_frames:
         # each env takes total_frames / num_envs steps, whatever share of them a worker holds
         steps = max(1, config.layout_ramp_frames // config.num_envs)

@@ -84,13 +84,15 @@ FAMILY_DEFAULTS: dict[str, dict[str, object]] = {
 }
 
 
-#: The forest's training options (:func:`~torchrl_collab.envs.scenes.forest`'s keywords):
-#: field, its value when off, its allowed range, the range's unit, what it draws.
+#: The forest's training options (:func:`~torchrl_collab.envs.scenes.forest`'s keywords, and
+#: the env's :class:`~torchrl_collab.envs.PathStarts`): field, its value when off, its allowed
+#: range, the range's unit, what it draws.
 FOREST_OPTIONS = (
     ("forest_narrow_fraction", 0.0, (0.0, 1.0), "", "trees"),
     ("forest_goal_spread", 0.0, (0.0, 0.8), " m", "destinations"),
     ("forest_start_spread", 0.5, (0.0, 0.8), " m", "starts"),
     ("forest_side_starts", 0.0, (0.0, 1.0), "", "starts"),
+    ("forest_path_starts", 0.0, (0.0, 0.9), "", "starts"),
 )
 
 
@@ -290,6 +292,14 @@ class TrainConfig:
             "help": "forest: fraction of the training episodes that start towards a side "
             "lane, |y| in 0.7-1.0 m, in line along the strip (in [0, 1]; the evaluation "
             "starts as the paper's)"
+        },
+    )
+    forest_path_starts: float = field(
+        default=0.0,
+        metadata={
+            "help": "forest: fraction of the training resets drawn at poses along "
+            "collision-free ways round narrow junctions (torchrl_collab.envs.PathStarts: a "
+            "reverse curriculum; in [0, 0.9]; the evaluation starts as the paper's)"
         },
     )
     scene_defaults: dict = field(
