@@ -8,7 +8,10 @@ rod), can get through without coming within ``--margin`` of a tree or a wall
 ``(x, y, heading)``). It prints the share of passable layouts by the layout's narrowest
 middle gap, and, given evaluation rows of policies on the same trials (``--rows``, the
 JSON that ``recipes/evaluate.py --trials N --seed S --json`` writes, with its per-trial
-``outcomes``), how each policy did on the passable and on the blocked layouts.
+``outcomes``), how each policy did on the passable and on the blocked layouts. With
+``--expert`` it also evaluates ``torchrl_collab.experts.ForestPathExpert`` (the search's
+motion through each layout, tracked by a feedback law) on the same trials: the row of a team
+that knows the way.
 
 Usage::
 
@@ -103,6 +106,7 @@ def main(argv=None) -> dict:
         help="clearance (m) the team keeps from trees and walls; one search per margin",
     )
     parser.add_argument("--rows", nargs="*", default=[], help="evaluation rows on these trials")
+    parser.add_argument("--expert", action="store_true", help="also evaluate ForestPathExpert")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
     if args.trials < 1:
@@ -149,6 +153,22 @@ def main(argv=None) -> dict:
                 f"{b['arrived']} / {b['trials']} | {b['collided']} |"
             )
         out["margins"][str(margin)] = entry
+    if args.expert:
+        from torchrl_collab.evaluation import evaluate
+        from torchrl_collab.experts import ForestPathExpert
+
+        start = time.perf_counter()
+        result = evaluate(
+            None,
+            scene="forest",
+            trials=args.trials,
+            seed=args.seed,
+            make_policy=ForestPathExpert,
+            env_kwargs={"range_rays": 0, "num_threads": 1},
+        )
+        out["expert"] = {**result.row(), "seconds": round(time.perf_counter() - start, 1)}
+        out["expert_outcomes"] = result.outcomes()
+        print(result.markdown("ForestPathExpert (planner and tracker)"))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return out

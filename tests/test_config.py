@@ -565,6 +565,7 @@ CHECKS = {
     "forest_side_starts": lambda b, v: _check_forest_side_starts(),
     "waypoints": lambda b, v: _check_waypoints(),
     "forest_path_starts": lambda b, v: _check_forest_path_starts(),
+    "imitation_iterations": lambda b, v: _check_imitation_iterations(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
 }
 
@@ -587,6 +588,14 @@ def _check_allocator_time_aware():  # excludes allocator_detrend, which NON_DEFA
         build_allocator(dataclasses.replace(config, method=m), 2).inner.time_aware
         for m in ("safe_happo", "macpo")
     )
+
+
+def _check_imitation_iterations():  # the forest only; the Trainer's stage: test_imitation.py
+    with pytest.raises(ValueError, match="--imitation-iterations learns from the forest"):
+        TrainConfig(scene="gate", imitation_iterations=1)
+    with pytest.raises(ValueError, match="--imitation-iterations must be >= 0"):
+        TrainConfig(scene="forest", imitation_iterations=-1)
+    return TrainConfig(scene="forest", imitation_iterations=3).imitation_iterations == 3
 
 
 def _check_forest_path_starts():  # the forest only, training only
@@ -747,6 +756,7 @@ def test_every_field_has_a_check():
         "forest_side_starts",  # the forest only: checked on its own config
         "waypoints",  # the forest only: checked on its own config
         "forest_path_starts",  # the forest only: checked on its own config
+        "imitation_iterations",  # the forest only: tests/test_imitation.py runs it
         "ray_address",
         "fixed_shares",  # only for safe_happo and macpo: checked on its own config
         "allocator_time_aware",  # excludes allocator_detrend: checked on its own config

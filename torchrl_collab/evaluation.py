@@ -213,7 +213,7 @@ class EvaluationResult:
 
 
 def evaluate(
-    policy: Callable[[TensorDictBase], TensorDictBase],
+    policy: Callable[[TensorDictBase], TensorDictBase] | None,
     *,
     scene: str = "gate",
     trials: int = 30,
@@ -222,6 +222,7 @@ def evaluate(
     env_kwargs: dict | None = None,
     contacts: bool = False,
     clearance: bool = False,
+    make_policy: Callable | None = None,
 ) -> EvaluationResult:
     """Run ``trials`` episodes of ``policy`` (deterministic) and compute the Table II row.
 
@@ -240,6 +241,9 @@ def evaluate(
             (for instance ``team``), which must match what the policy was
             trained on.
         contacts: also record the contact atlas (``result.contacts``).
+        make_policy: instead of ``policy`` (then ``None``), a function of the evaluation's
+            env that returns the policy: for a scripted one that reads the env itself, e.g.
+            :class:`~torchrl_collab.experts.ForestPathExpert`.
         clearance: also measure each trial's closest approach to an obstacle
             (``result.closest_approach``; clearances above the env's ``clearance_cutoff``,
             1 m by default, read as the cutoff).
@@ -260,7 +264,11 @@ def evaluate(
         env_kwargs["contact_positions"] = True
     if clearance:
         env_kwargs["clearance"] = True
+    if (policy is None) == (make_policy is None):
+        raise ValueError("evaluate: give a policy or make_policy, not both or neither")
     env = make_env(scene, num_envs=trials, seed=seed, robot=robot, **env_kwargs)
+    if make_policy is not None:
+        policy = make_policy(env)
     base = env.base_env
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()

@@ -294,6 +294,14 @@ class TrainConfig:
             "starts as the paper's)"
         },
     )
+    imitation_iterations: int = field(
+        default=0,
+        metadata={
+            "help": "forest: rounds of DAgger from the scripted planner-and-tracker "
+            "(torchrl_collab.experts.ForestPathExpert) before reinforcement learning, each "
+            "an episode's step limit of env steps (0: none; torchrl_collab.training.imitation)"
+        },
+    )
     forest_path_starts: float = field(
         default=0.0,
         metadata={
@@ -561,6 +569,15 @@ class TrainConfig:
                 f"--range-rays must be -1 (the scene's default) or >= 0, got {self.range_rays}"
             )
         self._validate_forest_options()
+        if self.imitation_iterations < 0:
+            raise ValueError(
+                f"--imitation-iterations must be >= 0, got {self.imitation_iterations}"
+            )
+        if self.imitation_iterations and self.scene != "forest":
+            raise ValueError(
+                "--imitation-iterations learns from the forest's scripted expert; "
+                f"--scene is {self.scene!r}"
+            )
         if self.waypoints and self.scene != "forest":
             raise ValueError(
                 "--waypoints reads the forest's gap planner (the only scene with one); "

@@ -61,6 +61,9 @@ from torchrl_collab.training.adapters import (
 from torchrl_collab.training.config import TrainConfig
 from torchrl_collab.training.diagnostics import flatten_diagnostics
 
+#: The seed stream (a worker index no collector uses) of the env that imitation learns on.
+IMITATION_STREAM = 1_000
+
 CHECKPOINT = "checkpoint.pt"
 #: The training history (one dict of scalars per logged iteration), written when a run ends.
 HISTORY = "history.json"
@@ -165,6 +168,8 @@ class Trainer:
             if config.init_from:
                 self.initialise_from(config.init_from)
             config.save(self.run_dir / "config.json")
+            if config.imitation_iterations:
+                self.imitate()
         self._last_good = self._state()
         self._saved_at = time.perf_counter()
         self.logger = self._make_logger()
@@ -524,6 +529,32 @@ class Trainer:
         os.replace(tmp, path)
         self._saved_at = time.perf_counter()
         return path
+
+    def imitate(self) -> list[dict]:
+        """Distil the forest's scripted expert into the actors before reinforcement
+        learning (:func:`~torchrl_collab.training.imitation.dagger`, ``imitation_iterations``
+        rounds of one episode's steps limit, on an env of its own seed stream); its rounds go to
+        ``imitation.json`` in the run directory and its wall-clock into the training time."""
+        from torchrl_collab.experts import ForestPathExpert
+        from torchrl_collab.training.builders import build_env, worker_seed
+        from torchrl_collab.training.imitation import dagger
+
+        cfg, start = self.config, time.perf_counter()
+        env = build_env(cfg, seed=worker_seed(cfg.seed, IMITATION_STREAM))
+        generator = torch.Generator().manual_seed(worker_seed(cfg.seed, IMITATION_STREAM))
+        with torch_threads(self.update_threads):
+            records = dagger(
+                self.policy,
+                env,
+                ForestPathExpert(env),
+                iterations=cfg.imitation_iterations,
+                steps=env.base_env.max_steps,
+                generator=generator,
+            )
+        env.close()
+        self.elapsed += time.perf_counter() - start
+        (self.run_dir / "imitation.json").write_text(json.dumps(records, indent=1))
+        return records
 
     def initialise_from(self, path: str | Path) -> None:
         """Start from another run's networks and multipliers (fresh optimisers, counters
