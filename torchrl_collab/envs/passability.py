@@ -113,17 +113,22 @@ def strip_passable(
     """
     if not margin > 0:
         raise ValueError(f"strip_passable: margin must be > 0, got {margin}")
-    step = 2 * margin
-    x0, x1 = x_range
-    xs = torch.arange(x0, x1 + 1e-9, step)
-    ys = torch.arange(-half_width, half_width + 1e-9, step)
-    n_headings = math.ceil(math.pi / (step / math.hypot(*half_extent)))
-    headings = torch.arange(n_headings) * (math.pi / n_headings)
+    xs, ys, headings = (g.float() for g in _pose_grid(half_width, x_range, half_extent, margin))
     out = []
     for part in trees.to(torch.float32).split(chunk):
         free = free_poses(part, tree_radius, half_width, xs, ys, headings, half_extent, margin)
         out.append(reachable_end(free))
     return torch.cat(out)
+
+
+def _pose_grid(half_width, x_range, half_extent, margin) -> tuple[torch.Tensor, ...]:
+    """The search's grid, float64: ``x`` and ``y`` every ``2 margin`` m, headings on
+    ``[0, pi)`` at most ``2 margin / hypot(a, b)`` rad apart."""
+    step = 2 * margin
+    xs = torch.arange(x_range[0], x_range[1] + 1e-9, step, dtype=torch.float64)
+    ys = torch.arange(-half_width, half_width + 1e-9, step, dtype=torch.float64)
+    n_headings = math.ceil(math.pi / (step / math.hypot(*half_extent)))
+    return xs, ys, torch.arange(n_headings, dtype=torch.float64) * (math.pi / n_headings)
 
 
 def _grow(reach: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
@@ -236,11 +241,7 @@ def strip_paths(
     """
     if not margin > 0:
         raise ValueError(f"strip_paths: margin must be > 0, got {margin}")
-    step = 2 * margin
-    xs = torch.arange(x_range[0], x_range[1] + 1e-9, step, dtype=torch.float64)
-    ys = torch.arange(-half_width, half_width + 1e-9, step, dtype=torch.float64)
-    n_headings = math.ceil(math.pi / (step / math.hypot(*half_extent)))
-    headings = torch.arange(n_headings, dtype=torch.float64) * (math.pi / n_headings)
+    xs, ys, headings = _pose_grid(half_width, x_range, half_extent, margin)
     out = []
     for part in trees.to(torch.float32).split(chunk):
         free = free_poses(
