@@ -1,11 +1,11 @@
 """Imitation before reinforcement: the actors learn a scripted expert's actions first (DAgger).
 
 A forest policy trained from scratch never finds the way round a narrow junction, although
-a planner that sees the layout does (README, *A planner and a tracking controller pass
-every layout*). :func:`dagger` distils such an expert into the actors, on their own
-observations, by dataset aggregation (Ross, Gordon and Bagnell, AISTATS 2011): at each
-iteration the envs run a mixture, each env following the expert with probability
-``beta_k = beta ** k`` for the iteration and the actors' mean otherwise, every visited
+a planner that sees the layout does (README, *A team that knows the way passes every
+layout*). :func:`dagger` distils such an expert into the actors, on their own observations,
+by dataset aggregation (Ross, Gordon and Bagnell, AISTATS 2011): at each iteration the envs
+run a mixture, each env following the expert with probability ``beta_k = beta ** k`` for the
+iteration and the actors' mean otherwise, every visited
 observation is labelled with the expert's action, and the actors' means are fitted to all
 labels so far by least squares in units of the action bounds,
 
