@@ -564,6 +564,7 @@ CHECKS = {
     "forest_start_spread": lambda b, v: _check_forest_start_spread(),
     "forest_side_starts": lambda b, v: _check_forest_side_starts(),
     "waypoints": lambda b, v: _check_waypoints(),
+    "waypoint_planner": lambda b, v: _check_waypoints(),  # with --waypoints: test_waypoints.py
     "forest_path_starts": lambda b, v: _check_forest_path_starts(),
     "imitation_iterations": lambda b, v: _check_imitation_iterations(),
     "allocator_time_aware": lambda b, v: _check_allocator_time_aware(),
@@ -755,6 +756,7 @@ def test_every_field_has_a_check():
         "forest_start_spread",  # the forest only: checked on its own config
         "forest_side_starts",  # the forest only: checked on its own config
         "waypoints",  # the forest only: checked on its own config
+        "waypoint_planner",  # with --waypoints only: tests/test_waypoints.py
         "forest_path_starts",  # the forest only: checked on its own config
         "imitation_iterations",  # the forest only: tests/test_imitation.py runs it
         "ray_address",

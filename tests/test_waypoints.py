@@ -1,6 +1,7 @@
 """The forest's gap planner (ForestGapPlanner) and the waypoints it adds to the observation."""
 
 import itertools
+import math
 
 import pytest
 import torch
@@ -137,7 +138,42 @@ def test_waypoints_need_a_scene_with_a_planner_and_the_config_carries_them():
     with pytest.raises(ValueError, match="--waypoints reads the forest's gap planner"):
         TrainConfig(scene="corridor", waypoints=True)
     config = TrainConfig(scene="forest", waypoints=True, num_envs=4)
-    assert sensing_kwargs(config)["waypoints"] is True
+    assert sensing_kwargs(config)["waypoints"] == "gaps"
     assert "waypoints" not in sensing_kwargs(TrainConfig(scene="forest"))
     env = build_env(config)
     assert env.base_env.waypoints and "waypoints" in env.observation_spec.keys()
+
+
+def test_path_waypoints_lie_ahead_on_a_clear_motion_of_the_team():
+    from torchrl_collab.envs import ForestPathPlanner
+    from torchrl_collab.envs.passability import free_poses
+
+    env = make_env("forest", num_envs=8, seed=5, waypoints="paths", range_rays=0)
+    td = env.reset()
+    base = env.base_env
+    assert isinstance(base.planner, ForestPathPlanner)
+    wp = td["waypoints"]  # [8, 2, 2]
+    payload = td["payload", "position"]
+    assert bool((wp[:, 1, 0] >= wp[:, 0, 0] - 0.2).all())  # the second one further on
+    assert bool(((wp[:, 0] - payload).norm(dim=-1) < 2.5).all())  # ahead (from x = -1.2 on)
+    # every waypoint is a position of a free pose: some heading keeps the team clear there
+    headings = torch.linspace(0, math.pi, 32)[:-1]
+    for b in range(8):
+        for x, y in wp[b].tolist():
+            free = free_poses(
+                base.obstacle_layout[b : b + 1].float(),
+                0.2,
+                1.65,
+                torch.tensor([x]),
+                torch.tensor([y]),
+                headings,
+                (0.95, 0.165),
+                0.09,
+            )
+            assert bool(free.any()), (b, x, y)
+    with pytest.raises(ValueError, match="waypoints must be False, True or one of"):
+        TransportEnv("forest", num_envs=1, waypoints="roads")
+    config = TrainConfig(scene="forest", waypoints=True, waypoint_planner="paths", num_envs=2)
+    assert isinstance(build_env(config).base_env.planner, ForestPathPlanner)
+    with pytest.raises(ValueError, match=r"--waypoint-planner must be one of \[.gaps., .paths.\]"):
+        TrainConfig(scene="forest", waypoints=True, waypoint_planner="roads")

@@ -44,11 +44,12 @@ from torchrl_collab.envs.transforms import (
     OpposingCommandCost,
 )
 from torchrl_collab.envs.transport import ROBOT_FEATURES, ROBOTS, TransportEnv
-from torchrl_collab.envs.waypoints import ForestGapPlanner
+from torchrl_collab.envs.waypoints import ForestGapPlanner, ForestPathPlanner
 
 __all__ = [
     "ClearanceCost",
     "ForestGapPlanner",
+    "ForestPathPlanner",
     "HardStartReplay",
     "PathStarts",
     "LayoutRamp",

@@ -39,6 +39,7 @@ from torchrl_collab.envs.team import (
     make_team,
     payload_segments,
 )
+from torchrl_collab.envs.waypoints import ForestPathPlanner
 from torchrl_collab.threads import torch_threads
 
 #: Robot choices: ``"planar"`` velocity bases, or ``"go2"`` quadrupeds on legs.
@@ -47,6 +48,9 @@ ROBOTS = ("planar", "go2")
 #: Frames the range finders' rays are laid out in: from the robot's heading, or from the
 #: world's +x (the same ray then looks the same way whichever way its robot faces).
 RANGE_FRAMES = ("body", "world")
+#: What ``TransportEnv(waypoints=...)`` observes: the forest's gap planner, or points on a
+#: planned motion of the team.
+WAYPOINT_PLANNERS = ("gaps", "paths")
 
 #: Features of one robot's observation block, in order (``F = 15 + range_rays``).
 ROBOT_FEATURES = (
@@ -182,10 +186,14 @@ class TransportEnv(EnvBase):
             (a robot's platform turns freely, so with body-frame rays a robot facing back
             sees the way ahead on its rear rays; world-frame rays show a scene the same
             way to every robot, whatever its heading).
-        waypoints: also observe the next two waypoints of the scene's planner (its
-            ``waypoint_planner``; the forest's picks one gap a column, the path of least
-            lateral travel through gaps at least 0.6 m wide): a global planner's decision
-            at each junction, which the policy then follows with its own sensing.
+        waypoints: also observe the next two waypoints of a planner, one of
+            :data:`WAYPOINT_PLANNERS` (``True``: ``"gaps"``): ``"gaps"``, the scene's
+            ``waypoint_planner`` (the forest's picks one gap a column, the path of least
+            lateral travel through gaps at least 0.6 m wide: a global planner's decision at
+            each junction), or ``"paths"``, points ahead on a collision-free motion of the
+            team through the layout (:class:`~torchrl_collab.envs.waypoints.ForestPathPlanner`,
+            what :class:`~torchrl_collab.experts.ForestPathExpert` steers for; one pose search
+            per placement).
         contact_positions: also report where each collision point touched (one more
             contact sensor per point, ``data="pos"``, read from the recorded substeps).
         clearance: also report each robot's and the payload's distance to the nearest
@@ -290,11 +298,24 @@ class TransportEnv(EnvBase):
             )
         if not clearance_cutoff > 0:
             raise ValueError(f"clearance_cutoff must be > 0, got {clearance_cutoff}")
-        self.waypoints = bool(waypoints)
-        if self.waypoints and self.scene.waypoint_planner is None:
+        if waypoints not in (False, True, *WAYPOINT_PLANNERS):
             raise ValueError(
-                "waypoints=True needs a scene with a waypoint planner (the forest's "
-                f"ForestGapPlanner), got scene {self.scene.name!r}"
+                f"waypoints must be False, True or one of {list(WAYPOINT_PLANNERS)}, "
+                f"got {waypoints!r}"
+            )
+        self.waypoints = "gaps" if waypoints is True else (waypoints or False)
+        self.planner = None
+        if self.waypoints:
+            if self.scene.waypoint_planner is None:
+                raise ValueError(
+                    "waypoints=True needs a scene with a waypoint planner (the forest's "
+                    f"ForestGapPlanner), got scene {self.scene.name!r}"
+                )
+            extras = self.scene.extras
+            self.planner = (
+                self.scene.waypoint_planner
+                if self.waypoints == "gaps"
+                else ForestPathPlanner(extras["tree_radius"], extras["forest_width"] / 2)
             )
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.num_envs = num_envs
@@ -465,10 +486,10 @@ class TransportEnv(EnvBase):
         # robot i's observation lists robots i, i+1, ..., i-1: blocks.index_select(1, _cyclic)
         # holds them row after row ([B, n * n, F], viewed as [B, n, n * F])
         self._cyclic = ((torch.arange(n)[:, None] + torch.arange(n)[None, :]) % n).reshape(-1)
-        self._features = len(ROBOT_FEATURES) + self.range_rays + 4 * self.waypoints
+        self._features = len(ROBOT_FEATURES) + self.range_rays + 4 * bool(self.waypoints)
         if self.waypoints:  # the planner's tables of each env's layout, redrawn at placement
-            planner, trees = self.scene.waypoint_planner, self._geom_pos[:, self._movable_ids, :2]
-            self._plan = planner.plan(trees, self._destination)
+            trees = self._geom_pos[:, self._movable_ids, :2]
+            self._plan = self.planner.plan(trees, self._destination)
 
     def _make_specs(self):
         B, n, F = self.num_envs, self.n_agents, self._features
@@ -650,9 +671,7 @@ class TransportEnv(EnvBase):
         if layout.destination is not None:
             self._destination[ids] = layout.destination.to(torch.float32)
         if self.waypoints:
-            self._plan[ids] = self.scene.waypoint_planner.plan(
-                layout.centre, self._destination[ids]
-            )
+            self._plan[ids] = self.planner.plan(layout.centre, self._destination[ids])
         self._obstacles.place(
             ids, self._movable_columns, layout.centre, layout.half_size, layout.yaw
         )
@@ -799,7 +818,7 @@ class TransportEnv(EnvBase):
             ranges = self._ranges.clone()
             parts.append(ranges)
         if self.waypoints:
-            waypoints = self.scene.waypoint_planner.waypoints(self._plan, payload[:, :2])
+            waypoints = self.planner.waypoints(self._plan, payload[:, :2])
             parts.append(waypoints.view(B, 1, 4).expand(B, n, 4))
         blocks = torch.cat(parts, -1)  # [B, n, F]
         observation = blocks.index_select(1, self._cyclic).view(B, n, -1)

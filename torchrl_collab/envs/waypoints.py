@@ -147,3 +147,73 @@ class ForestGapPlanner:
         y = torch.cat([here.gather(1, choice), then.gather(1, after)], -1)
         xs = torch.cat([x.gather(1, j), x.gather(1, j + 1)], -1)
         return torch.stack([xs, y], -1)
+
+
+class ForestPathPlanner:
+    """Waypoints on a collision-free motion of the team through a forest layout.
+
+    At each placement it finds the motion (:func:`~torchrl_collab.envs.passability.strip_paths`,
+    poses one grid step apart that keep ``margin`` from the trees and walls); at each step
+    the waypoints are the positions ``lookahead`` and ``2 lookahead`` grid steps beyond the
+    pose nearest the payload (the motion's last pose once it runs out). What
+    :class:`~torchrl_collab.experts.ForestPathExpert` steers for, so that a policy observing
+    them can imitate it.
+
+    Args:
+        tree_radius, half_width: the forest's trees and strip.
+        margin: the motion's clearance, m.
+        lookahead: grid steps between the waypoints.
+        max_poses: poses kept of each motion (a longer one is cut there).
+
+    Examples:
+        >>> planner = ForestPathPlanner(0.2, 1.65)
+        >>> plan = planner.plan(torch.tensor([[[4.0, 0.3], [4.0, -0.3]]]), torch.tensor([[8.4, 0.0]]))
+        >>> wp = planner.waypoints(plan, torch.tensor([[3.0, 0.9]]))  # beside the trees, above
+        >>> bool((wp[0, :, 0] > 3.0).all()), bool((wp[0, :, 1].abs() > 0.6).all())
+        (True, True)
+    """
+
+    def __init__(
+        self,
+        tree_radius: float,
+        half_width: float,
+        *,
+        margin: float = 0.1,
+        lookahead: int = 3,
+        max_poses: int = 192,
+    ):
+        if lookahead < 1 or max_poses < 2:
+            raise ValueError(
+                f"ForestPathPlanner: lookahead must be >= 1 and max_poses >= 2, got "
+                f"{lookahead}, {max_poses}"
+            )
+        self.tree_radius, self.half_width, self.margin = tree_radius, half_width, margin
+        self.lookahead, self.max_poses = lookahead, max_poses
+
+    def plan(self, trees: torch.Tensor, destination: torch.Tensor) -> TensorDict:
+        """``poses`` ``[k, max_poses, 2]`` (each motion's positions, padded with its last;
+        the destination where there is no motion) and ``length`` ``[k]``."""
+        from torchrl_collab.envs.passability import strip_paths
+
+        paths = strip_paths(
+            trees, tree_radius=self.tree_radius, half_width=self.half_width, margin=self.margin
+        )
+        k, L = len(paths), self.max_poses
+        poses = destination.to(torch.float32)[:, None].repeat(1, L, 1)
+        length = torch.ones(k, dtype=torch.long)
+        for i, path in enumerate(paths):
+            if len(path):
+                xy = path[:L, :2].to(torch.float32)
+                poses[i, : len(xy)] = xy
+                poses[i, len(xy) :] = xy[-1]
+                length[i] = len(xy)
+        return TensorDict({"poses": poses, "length": length}, batch_size=[k])
+
+    def waypoints(self, plan: TensorDict, payload_position: torch.Tensor) -> torch.Tensor:
+        """``[B, 2, 2]``: the motion's positions ``lookahead`` and ``2 lookahead`` steps
+        beyond the pose nearest ``payload_position`` ``[B, 2]``."""
+        poses, last = plan["poses"], plan["length"][:, None] - 1
+        nearest = (poses - payload_position[:, None]).norm(dim=-1).argmin(-1, keepdim=True)
+        ahead = torch.cat([nearest + self.lookahead, nearest + 2 * self.lookahead], -1)
+        index = torch.minimum(ahead, last)[..., None].expand(-1, -1, 2)
+        return poses.gather(1, index)

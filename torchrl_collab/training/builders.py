@@ -80,11 +80,11 @@ def sensing_kwargs(config: TrainConfig) -> dict:
         >>> sensing_kwargs(TrainConfig(scene="forest", range_frame="world"))["range_frame"]
         'world'
         >>> sensing_kwargs(TrainConfig(scene="forest", waypoints=True))["waypoints"]
-        True
+        'gaps'
     """
     rays = config.range_rays if config.range_rays >= 0 else make_scene(config.scene).range_rays
     sensed = {"range_rays": rays, "range_frame": config.range_frame} if rays else {"range_rays": 0}
-    return {**sensed, "waypoints": True} if config.waypoints else sensed
+    return {**sensed, "waypoints": config.waypoint_planner} if config.waypoints else sensed
 
 
 def build_env(

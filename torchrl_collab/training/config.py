@@ -28,7 +28,7 @@ import torch
 from torchrl_collab.allocation.acquisition import ACQUISITIONS
 from torchrl_collab.envs.scenes import SCENES, corridor_family, gate_family
 from torchrl_collab.envs.team import TEAMS
-from torchrl_collab.envs.transport import RANGE_FRAMES, ROBOTS
+from torchrl_collab.envs.transport import RANGE_FRAMES, ROBOTS, WAYPOINT_PLANNERS
 from torchrl_collab.objectives.sequential import BUDGET_HORIZONS
 
 METHODS = ("safe_happo", "uca", "happo", "mappo", "macpo")
@@ -225,6 +225,14 @@ class TrainConfig:
             "help": "append the next two waypoints of the scene's planner to each robot's "
             "observation (the forest only: one gap a column, the path of least lateral "
             "travel through gaps at least 0.6 m wide; torchrl_collab.envs.ForestGapPlanner)"
+        },
+    )
+    waypoint_planner: str = field(
+        default="gaps",
+        metadata={
+            "help": "with --waypoints: 'gaps', the forest's gap planner, or 'paths', points "
+            "ahead on a collision-free motion of the team (torchrl_collab.envs.ForestPathPlanner"
+            ", what the imitation's expert steers for)"
         },
     )
     randomise_scene: bool = field(
@@ -472,6 +480,7 @@ class TrainConfig:
             "robot": ROBOT_NAMES,
             "tracking": TRACKINGS,
             "range_frame": RANGE_FRAMES,
+            "waypoint_planner": WAYPOINT_PLANNERS,
             "team": TEAM_NAMES,
             "collector_backend": COLLECTOR_BACKENDS,
         }
