@@ -90,3 +90,26 @@ def test_the_trainer_imitates_before_it_reinforces(tmp_path):
     assert trainer.elapsed > 0 and math.isfinite(records[0]["loss"])
     with pytest.raises(ValueError, match="--imitation-iterations learns from the forest"):
         TrainConfig(scene="gate", imitation_iterations=2)
+
+
+def test_the_imitation_benchmark_runs_the_stage_and_evaluates_the_student(tmp_path, load_benchmark):
+    out = load_benchmark("forest_imitation").main(
+        [
+            "--trials",
+            "2",
+            "--imitation-iterations",
+            "1",
+            "--num-envs",
+            "3",
+            "--num-threads",
+            "1",
+            "--waypoints",
+            "--waypoint-planner",
+            "paths",
+            "--json",
+            str(tmp_path / "row.json"),
+        ]
+    )
+    saved = json.loads((tmp_path / "row.json").read_text())
+    assert saved["imitation"][0]["samples"] == 3 * 200 and saved["trials"] == 2
+    assert out["config"]["waypoint_planner"] == "paths" and 0 <= saved["collision_rate"] <= 100

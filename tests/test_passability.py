@@ -132,3 +132,33 @@ def test_path_starts_need_the_forest_and_a_fraction_below_one():
         TrainConfig(scene="gate", forest_path_starts=0.2)
     with pytest.raises(ValueError, match=r"--forest-path-starts must be in \[0, 0.9\]"):
         TrainConfig(scene="forest", forest_path_starts=0.95)
+
+
+def test_the_passability_benchmark_splits_policies_and_runs_the_expert(tmp_path, load_benchmark):
+    import json
+
+    row = {"outcomes": {"arrived": [True, False, True], "collided": [False, True, False]}}
+    (tmp_path / "policy.json").write_text(json.dumps(row))
+    out = load_benchmark("forest_passability").main(
+        [
+            "--trials",
+            "3",
+            "--seed",
+            "60000",
+            "--margin",
+            "0.1",
+            "--expert",
+            "--rows",
+            str(tmp_path / "policy.json"),
+            "--json",
+            str(tmp_path / "out.json"),
+        ]
+    )
+    entry = out["margins"]["0.1"]
+    assert entry["passable"] == 3 and len(entry["per_trial"]) == 3
+    assert entry["policies"]["policy.json"]["passable"] == {
+        "trials": 3,
+        "arrived": 2,
+        "collided": 1,
+    }
+    assert out["expert"]["collision_rate"] == 0.0 and out["expert"]["arrival_rate"] == 100.0
