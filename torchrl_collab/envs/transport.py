@@ -112,10 +112,12 @@ class TransportEnv(EnvBase):
       horizontal, cast against the obstacles once per step
       (:class:`~torchrl_collab.envs.ranging.PlanarRangeFinders`): the same values as in
       the observation blocks.
-    - With ``waypoints=True``: ``"waypoints"`` ``[B, 2, 2]``, the next two gaps (x, y) in m
-      of the scene's planned path from the payload's position (the forest's
-      :class:`~torchrl_collab.envs.waypoints.ForestGapPlanner`), also the last four
-      features of every observation block (after the range readings), in the world frame.
+    - With ``waypoints``: ``"waypoints"`` ``[B, 2, 2]``, two waypoints (x, y) in m ahead of
+      the payload: the next two gaps of the forest's
+      :class:`~torchrl_collab.envs.waypoints.ForestGapPlanner` (``True`` or ``"gaps"``), or
+      two points ahead on a planned motion of the team
+      (:class:`~torchrl_collab.envs.waypoints.ForestPathPlanner`, ``"paths"``); also the last
+      four features of every observation block (after the range readings), world frame.
     - ``"state"``: ``[B, n * F + 5]``: every robot's block in robot order, the
       payload's ``(x, y, cos yaw, sin yaw)`` and the elapsed fraction of the
       step limit (truncation is then predictable for a critic).

@@ -222,9 +222,10 @@ class TrainConfig:
     waypoints: bool = field(
         default=False,
         metadata={
-            "help": "append the next two waypoints of the scene's planner to each robot's "
-            "observation (the forest only: one gap a column, the path of least lateral "
-            "travel through gaps at least 0.6 m wide; torchrl_collab.envs.ForestGapPlanner)"
+            "help": "append two waypoints of a planner to each robot's observation (the "
+            "forest only; --waypoint-planner: 'gaps', one gap a column, the path of least "
+            "lateral travel through gaps at least 0.6 m wide, or 'paths', points ahead on a "
+            "planned motion of the team)"
         },
     )
     waypoint_planner: str = field(
